@@ -1,7 +1,36 @@
+//! # zerobp-core: the pure algorithms of zero-shot bin picking
+//!
+//! The one design decision of this crate: **it does no IO of any kind** — no
+//! files, sockets, threads, clocks or environment. Everything here is a
+//! function of its arguments, so every stage of a picking cycle (clouds,
+//! meshes, symmetry, registration, verification) can be tested alone, replayed
+//! byte for byte from a recorded frame, and built for a bare aarch64 target
+//! where CI proves that nothing in it reaches for the operating system.
+//! Adapters that touch the world (mesh files, the model store, cameras, the
+//! PLC, ONNX Runtime) live in other crates and hand plain data in.
+//!
+//! Conventions, everywhere: lengths in metres and angles in radians;
+//! transforms named `a_from_b` ([`transform::Rigid3`]); `model_*` for the CAD
+//! side, `scene_*` for the camera side; degenerate geometry is an `Err`,
+//! never a NaN; randomness only through a caller-supplied seed.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`transform`] | rigid transforms, the BOP mm boundary |
+//! | [`wsvd`] | weighted Kabsch/SVD |
+//! | [`spatial`] | k-nearest and radius search |
+//! | [`cloud`] | voxel subsampling, PCA normals, farthest-point sampling |
+//! | [`icp`] | point-to-plane ICP with robust kernels |
+//! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
+//! | [`symmetry`] | discrete and continuous rotational symmetries |
+//! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
+
 pub mod cloud;
 pub mod icp;
 pub mod mesh;
+pub mod pyramid;
 pub mod rng;
 pub mod spatial;
+pub mod symmetry;
 pub mod transform;
 pub mod wsvd;
