@@ -20,10 +20,14 @@ use crate::transform::Rigid3;
 /// Settings of [`detect_symmetries`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SymmetryParams {
-    /// A rotation is a symmetry when the 95th percentile of the distance of
+    /// A rotation is a symmetry when the `quantile` of the distance of
     /// rotated surface points to the surface is at most this fraction of the
     /// diameter.
     pub tolerance_frac: f64,
+    /// Quantile of the deviations that must be within tolerance (0.99: at
+    /// most 1 % of the surface may differ, which still tolerates sampling
+    /// effects at sharp edges but not a keyway or a cross hole).
+    pub quantile: f64,
     /// Highest order n of a discrete rotation (2π/n) tested per axis.
     pub max_order: u32,
     /// Surface points that are rotated and measured.
@@ -37,6 +41,7 @@ impl Default for SymmetryParams {
     fn default() -> Self {
         Self {
             tolerance_frac: 0.01,
+            quantile: 0.99,
             max_order: 64,
             probe_points: 1500,
             reference_points: 30_000,
@@ -95,6 +100,7 @@ struct Probe {
     /// few spacings are sampling, not geometry.
     spacing: f64,
     tolerance: f64,
+    quantile: f64,
 }
 
 impl Probe {
@@ -109,30 +115,47 @@ impl Probe {
             reference_normals: reference.normals,
             spacing,
             tolerance: p.tolerance_frac * diameter,
+            quantile: p.quantile.clamp(0.5, 1.0),
         }
     }
 
-    /// 95th percentile of the deviation of the rotated probes, metres;
-    /// `stride` > 1 screens with a subset. Stops early (returns ∞) once the
-    /// percentile cannot pass any more.
-    fn deviation(&self, s: &Rigid3, stride: usize) -> f64 {
-        let count = self.probes.len().div_ceil(stride);
-        let allowed_bad = count / 20;
-        let mut bad = 0usize;
-        let mut devs = Vec::with_capacity(count);
-        for (p, n) in self.probes.iter().step_by(stride) {
-            let x = s * p;
-            let nx = s.rotation * n;
-            let Some(nb) = self.tree.nearest(&x) else { return f64::INFINITY };
+    /// Distance of one rotated probe from the surface, metres: the smallest
+    /// point-to-plane distance to one of its nearest reference samples that
+    /// faces the same way and lies within two sample spacings along the
+    /// plane (so a probe near an edge is measured against its own face, not
+    /// the neighbouring one), else the plain distance to the nearest sample.
+    fn one_deviation(&self, s: &Rigid3, p: &Point3<f64>, n: &Vector3<f64>) -> f64 {
+        let x = s * p;
+        let nx = s.rotation * n;
+        let mut best = f64::INFINITY;
+        for nb in self.tree.knn(&x, 8) {
             let d = x - self.reference[nb.index];
             let rn = self.reference_normals[nb.index];
             let normal_part = d.dot(&rn).abs();
             let tangential = (d.norm_squared() - normal_part * normal_part).max(0.0).sqrt();
-            let mut dev = if tangential <= 2.0 * self.spacing { normal_part } else { d.norm() };
-            // A point on the far side of a thin wall is not a match.
-            if nx.dot(&rn) < 0.0 && dev < self.tolerance {
-                dev = d.norm().max(self.tolerance * 1.01);
-            }
+            let dev = if nx.dot(&rn) > 0.7 && tangential <= 2.0 * self.spacing {
+                normal_part
+            } else if nx.dot(&rn) > 0.0 {
+                d.norm()
+            } else {
+                // The far side of a thin wall is not a match.
+                d.norm().max(self.tolerance * 1.01)
+            };
+            best = best.min(dev);
+        }
+        best
+    }
+
+    /// Quantile of the deviation of the rotated probes, metres;
+    /// `stride` > 1 screens with a subset. Stops early (returns ∞) once the
+    /// percentile cannot pass any more.
+    fn deviation(&self, s: &Rigid3, stride: usize) -> f64 {
+        let count = self.probes.len().div_ceil(stride);
+        let allowed_bad = ((1.0 - self.quantile) * count as f64).floor() as usize;
+        let mut bad = 0usize;
+        let mut devs = Vec::with_capacity(count);
+        for (p, n) in self.probes.iter().step_by(stride) {
+            let dev = self.one_deviation(s, p, n);
             if dev > self.tolerance {
                 bad += 1;
                 if bad > allowed_bad {
@@ -141,8 +164,19 @@ impl Probe {
             }
             devs.push(dev);
         }
+        self.quantile_of(devs)
+    }
+
+    fn quantile_of(&self, mut devs: Vec<f64>) -> f64 {
         devs.sort_by(f64::total_cmp);
-        devs[(devs.len() * 95 / 100).min(devs.len() - 1)]
+        let at = ((devs.len() as f64 * self.quantile).ceil() as usize).saturating_sub(1);
+        devs[at.min(devs.len() - 1)]
+    }
+
+    /// The quantile without early exit (for explanations).
+    fn deviation_full(&self, s: &Rigid3) -> f64 {
+        let devs: Vec<f64> = self.probes.iter().map(|(p, n)| self.one_deviation(s, p, n)).collect();
+        self.quantile_of(devs)
     }
 
     fn passes(&self, s: &Rigid3) -> bool {
@@ -301,19 +335,68 @@ fn detect_isotropic(mesh: &TriMesh, probe: &Probe, centroid: &Point3<f64>, max_o
     }
 }
 
-fn is_continuous(probe: &Probe, axis: &Vector3<f64>, c: &Point3<f64>) -> bool {
-    // Angles that are no simple fraction of a turn.
-    [0.29, 0.77, 1.31, 2.03, 2.71].iter().all(|&a| probe.passes(&rotation_about(axis, c, a)))
+/// Per-axis evidence behind [`detect_symmetries`], for `zerobp cad info
+/// --explain`: why a part was (not) found symmetric.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AxisEvidence {
+    /// Principal axis, model frame.
+    pub axis: Vector3<f64>,
+    /// Second moment about the centroid along this axis, m².
+    pub moment_m2: f64,
+    /// Largest quantile deviation over the continuous-test angles, m.
+    pub continuous_deviation_m: f64,
+    /// (order n, deviation of the 2π/n rotation in m) for the best three
+    /// orders n ≤ 12.
+    pub best_orders: Vec<(u32, f64)>,
 }
 
+/// The tolerance in metres and the evidence for each principal axis.
+pub fn explain_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> (f64, Vec<AxisEvidence>) {
+    let probe = Probe::new(mesh, mesh.diameter(), params);
+    let centroid = mesh.surface_centroid();
+    let (axes, moments) = surface_moments(mesh, &centroid);
+    let full = |s: &Rigid3| probe.deviation_full(s);
+    let evidence = (0..3)
+        .map(|k| {
+            let axis = axes[k];
+            let continuous_deviation_m = CONTINUOUS_TEST_ANGLES
+                .iter()
+                .map(|&a| full(&rotation_about(&axis, &centroid, a)))
+                .fold(0.0, f64::max);
+            // Low orders only: rotations by 2π/n for large n are close to
+            // the identity and look good on any part.
+            let mut orders: Vec<(u32, f64)> = (2..=params.max_order.min(12))
+                .map(|n| (n, full(&rotation_about(&axis, &centroid, std::f64::consts::TAU / n as f64))))
+                .collect();
+            orders.sort_by(|a, b| a.1.total_cmp(&b.1));
+            orders.truncate(3);
+            AxisEvidence {
+                axis,
+                moment_m2: moments[k],
+                continuous_deviation_m,
+                best_orders: orders,
+            }
+        })
+        .collect();
+    (probe.tolerance, evidence)
+}
+
+/// Angles of the continuous test: no simple fraction of a turn.
+const CONTINUOUS_TEST_ANGLES: [f64; 5] = [0.29, 0.77, 1.31, 2.03, 2.71];
+
+fn is_continuous(probe: &Probe, axis: &Vector3<f64>, c: &Point3<f64>) -> bool {
+    CONTINUOUS_TEST_ANGLES.iter().all(|&a| probe.passes(&rotation_about(axis, c, a)))
+}
+
+/// The largest n ≤ `max_order` such that *every* rotation 2πk/n about the
+/// axis is a symmetry: the whole cyclic group is checked, because a small
+/// feature (a keyway) lets rotations close to the identity pass while
+/// rotations far from it fail, and a partial group is no symmetry group.
 fn highest_order(probe: &Probe, axis: &Vector3<f64>, c: &Point3<f64>, max_order: u32) -> Option<u32> {
     let turn = std::f64::consts::TAU;
-    (2..=max_order).rev().find(|&n| {
-        // A true n-fold symmetry also passes at 2·2π/n; checking both rejects
-        // orders that only pass by being close to the identity.
-        probe.passes(&rotation_about(axis, c, turn / n as f64))
-            && (n < 3 || probe.passes(&rotation_about(axis, c, 2.0 * turn / n as f64)))
-    })
+    (2..=max_order)
+        .rev()
+        .find(|&n| (1..=n / 2).all(|k| probe.passes(&rotation_about(axis, c, turn * k as f64 / n as f64))))
 }
 
 /// 2-fold axes in the plane spanned by `u`, `v`: a 1° scan, then a golden

@@ -1,0 +1,87 @@
+//! # zerobp: the binary
+//!
+//! One executable, many subcommands (`cad`, `bench`, and as the product grows
+//! `daemon`, `demo`, `estimate`, `eval`, `synth`, `calibrate`, `plc`). The key
+//! decision of this crate: it is the only place that owns process concerns —
+//! argument parsing, logging, exit codes, the environment — and it turns
+//! library errors into one `anyhow` chain per failure, printed once, with the
+//! file or setting that caused it and what to do about it.
+
+mod bench;
+mod cad;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Zero-shot bin picking from CAD models.
+#[derive(Debug, Parser)]
+#[command(name = "zerobp", version, about, long_about = None)]
+struct Cli {
+    /// Log filter (error, warn, info, debug, trace or a tracing directive);
+    /// RUST_LOG overrides it.
+    #[arg(long, global = true, default_value = "info")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Prepare, inspect and list CAD models in the model store.
+    #[command(subcommand)]
+    Cad(cad::CadCommand),
+    /// Run the micro-benchmarks of the geometry core and the model store and
+    /// print a table with ratios against baselines measured in this process.
+    Bench(bench::BenchArgs),
+}
+
+/// The model store directory: `--store`, else `$ZEROBP_STORE`, else the
+/// systemd `StateDirectory`, else `$XDG_DATA_HOME/zerobp/models`, else
+/// `~/.local/share/zerobp/models`.
+pub fn resolve_store(explicit: Option<PathBuf>) -> PathBuf {
+    if let Some(p) = explicit {
+        return p;
+    }
+    if let Some(state) = std::env::var_os("STATE_DIRECTORY") {
+        // systemd may pass several, colon-separated: the first is ours.
+        if let Some(first) = state.to_string_lossy().split(':').next().filter(|s| !s.is_empty()) {
+            return PathBuf::from(first).join("models");
+        }
+    }
+    if let Some(xdg) = std::env::var_os("XDG_DATA_HOME").filter(|s| !s.is_empty()) {
+        return PathBuf::from(xdg).join("zerobp/models");
+    }
+    if let Some(home) = std::env::var_os("HOME").filter(|s| !s.is_empty()) {
+        return PathBuf::from(home).join(".local/share/zerobp/models");
+    }
+    PathBuf::from("zerobp-models")
+}
+
+fn init_logging(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .or_else(|_| tracing_subscriber::EnvFilter::try_new(filter))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(&cli.log);
+    let result = match cli.command {
+        Command::Cad(c) => cad::run(c),
+        Command::Bench(b) => bench::run(&b),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
