@@ -216,26 +216,38 @@ pub fn encode(model: &PreparedModel) -> Vec<u8> {
 /// The header alone, when its checksum holds (to learn the source of a
 /// damaged artifact).
 pub fn decode_header(bytes: &[u8]) -> Result<(ArtifactHeader, usize), Staleness> {
-    let corrupt = |s: &str| Staleness::Corrupt(s.to_owned());
-    if bytes.len() < 16 || &bytes[..8] != MAGIC {
-        return Err(corrupt("not a zerobp model artifact (bad magic)"));
-    }
-    let version = u32::from_le_bytes(take4(bytes, 8));
+    let (header, at, version) = parse_header(bytes)?;
     if version != FORMAT_VERSION {
         return Err(Staleness::FormatVersion {
             found: version,
             expected: FORMAT_VERSION,
         });
     }
+    Ok((header, at))
+}
+
+/// Header, end offset and format version, for any version whose header
+/// still decodes with today's layout.
+fn parse_header(bytes: &[u8]) -> Result<(ArtifactHeader, usize, u32), Staleness> {
+    let corrupt = |s: &str| Staleness::Corrupt(s.to_owned());
+    if bytes.len() < 16 || &bytes[..8] != MAGIC {
+        return Err(corrupt("not a zerobp model artifact (bad magic)"));
+    }
+    let version = u32::from_le_bytes(take4(bytes, 8));
     let header_len = u32::from_le_bytes(take4(bytes, 12)) as usize;
     let header_end = 16usize.checked_add(header_len).filter(|&e| e + 4 <= bytes.len()).ok_or_else(|| corrupt("truncated header"))?;
     let header_bytes = &bytes[16..header_end];
     if crc32fast::hash(header_bytes) != u32::from_le_bytes(take4(bytes, header_end)) {
         return Err(corrupt("header checksum mismatch"));
     }
-    let header: ArtifactHeader =
-        postcard::from_bytes(header_bytes).map_err(|e| Staleness::Corrupt(format!("header does not decode: {e}")))?;
-    Ok((header, header_end + 4))
+    let header: ArtifactHeader = postcard::from_bytes(header_bytes).map_err(|e| {
+        if version == FORMAT_VERSION {
+            Staleness::Corrupt(format!("header does not decode: {e}"))
+        } else {
+            Staleness::FormatVersion { found: version, expected: FORMAT_VERSION }
+        }
+    })?;
+    Ok((header, header_end + 4, version))
 }
 
 /// Decodes and verifies a whole artifact.
@@ -381,9 +393,10 @@ impl ModelStore {
 
     /// Loads model `name`, verifying it against its source when the source is
     /// still there, and rebuilding it (from the source path and units its
-    /// header names) when it is stale or damaged. `params` are the
-    /// preprocessing parameters this caller requires.
-    pub fn load(&self, name: &str, params: &PrepareParams) -> Result<Prepared, StoreError> {
+    /// header names) when it is stale or damaged. `required` are the
+    /// preprocessing parameters this caller needs (the pipeline's, which must
+    /// match the network); `None` accepts those the artifact was made with.
+    pub fn load(&self, name: &str, required: Option<&PrepareParams>) -> Result<Prepared, StoreError> {
         check_name(name)?;
         let path = self.path_of(name);
         let bytes = std::fs::read(&path).map_err(|_| StoreError::UnknownModel {
@@ -392,9 +405,11 @@ impl ModelStore {
         })?;
         let (header, reason) = match decode(&bytes) {
             Ok(model) => {
+                let params = required.cloned().unwrap_or_else(|| model.header.params.clone());
                 // A model installed without its source stays usable as written.
                 let Ok(source) = std::fs::read(&model.header.source_path) else {
-                    if model.header.params_hash == params_hash(params, model.header.units) {
+                    let now = params_hash(&params, model.header.units);
+                    if model.header.params_hash == now {
                         return Ok(Prepared {
                             model,
                             path,
@@ -402,12 +417,10 @@ impl ModelStore {
                             artifact_bytes: bytes.len() as u64,
                         });
                     }
-                    return self.rebuild_from_header(&path, model.header.clone(), params, Staleness::ParamsChanged {
-                        was: model.header.params_hash.clone(),
-                        now: params_hash(params, model.header.units),
-                    });
+                    let was = model.header.params_hash.clone();
+                    return self.rebuild_from_header(&path, model.header, &params, Staleness::ParamsChanged { was, now });
                 };
-                match freshness(&model.header, &sha256_hex(&source), params, model.header.units) {
+                match freshness(&model.header, &sha256_hex(&source), &params, model.header.units) {
                     None => {
                         return Ok(Prepared {
                             model,
@@ -424,7 +437,8 @@ impl ModelStore {
                 None => return Err(StoreError::Unrecoverable { path, reason }),
             },
         };
-        self.rebuild_from_header(&path, header, params, reason)
+        let params = required.cloned().unwrap_or_else(|| header.params.clone());
+        self.rebuild_from_header(&path, header, &params, reason)
     }
 
     fn rebuild_from_header(
@@ -533,11 +547,11 @@ fn freshness(header: &ArtifactHeader, source_sha256: &str, params: &PrepareParam
     })
 }
 
-/// The header of an artifact of this format version whose body is damaged.
-/// Artifacts of other versions are not decoded (their header layout may
-/// differ); they are rebuilt by `prepare`, not by `load`.
+/// The header of an artifact whose body is damaged or of another format
+/// version, when the header itself is intact and still decodes; without it
+/// the source is unknown and `load` cannot rebuild.
 fn decode_header_any_version(bytes: &[u8]) -> Option<ArtifactHeader> {
-    decode_header(bytes).ok().map(|(h, _)| h)
+    parse_header(bytes).ok().map(|(h, _, _)| h)
 }
 
 #[cfg(test)]
@@ -585,7 +599,7 @@ mod tests {
         let second = store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
         assert_eq!(second.rebuilt, None, "cache hit");
         assert_eq!(second.model, first.model);
-        let loaded = store.load("part", &quick()).expect("load");
+        let loaded = store.load("part", Some(&quick())).expect("load");
         assert_eq!(loaded.rebuilt, None);
         assert_eq!(loaded.model, first.model);
         // No temporary files are left behind.
@@ -601,13 +615,17 @@ mod tests {
         let store = ModelStore::open(dir.path()).expect("open");
         store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
         write_box(&mesh, 50.0);
-        let p = store.load("part", &quick()).expect("load");
+        let p = store.load("part", Some(&quick())).expect("load");
         assert!(matches!(p.rebuilt, Some(Staleness::SourceChanged { .. })), "{:?}", p.rebuilt);
         assert!((p.model.body.aabb.size().x - 0.05).abs() < 1e-9);
         let mut other = quick();
         other.seed += 1;
-        let p = store.load("part", &other).expect("load");
+        let p = store.load("part", Some(&other)).expect("load");
         assert!(matches!(p.rebuilt, Some(Staleness::ParamsChanged { .. })));
+        // Accepting the recorded parameters keeps the artifact as it is.
+        let p = store.load("part", None).expect("load");
+        assert_eq!(p.rebuilt, None);
+        assert_eq!(p.model.header.params, other);
         let p = store.prepare(&mesh, None, Units::Centimetres, &other).expect("prepare");
         assert!(matches!(p.rebuilt, Some(Staleness::ParamsChanged { .. })), "units are part of the key");
         assert!((p.model.body.aabb.size().x - 0.5).abs() < 1e-9);
@@ -627,7 +645,7 @@ mod tests {
         let n = flipped.len();
         flipped[n - 100] ^= 0x40;
         std::fs::write(&path, &flipped).expect("write");
-        let p = store.load("part", &quick()).expect("load");
+        let p = store.load("part", Some(&quick())).expect("load");
         assert_eq!(p.rebuilt, Some(Staleness::Corrupt("body checksum mismatch".into())));
         assert_eq!(p.model.body, good.model.body);
         std::fs::write(&path, &clean[..clean.len() / 2]).expect("write");
@@ -635,7 +653,7 @@ mod tests {
         assert!(matches!(p.rebuilt, Some(Staleness::Corrupt(_))));
         // Garbage with no header and no source to go back to: a clear error.
         std::fs::write(&path, b"garbage").expect("write");
-        let e = store.load("part", &quick()).expect_err("unrecoverable");
+        let e = store.load("part", Some(&quick())).expect_err("unrecoverable");
         assert!(e.to_string().contains("cad prepare"), "{e}");
         // A damaged artifact whose source is gone: a clear error, not a model.
         store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
@@ -644,7 +662,7 @@ mod tests {
         bytes[n - 10] ^= 1;
         std::fs::write(&path, &bytes).expect("write");
         std::fs::remove_file(&mesh).expect("rm");
-        let e = store.load("part", &quick()).expect_err("no source");
+        let e = store.load("part", Some(&quick())).expect_err("no source");
         assert!(matches!(e, StoreError::SourceUnavailable { .. }), "{e}");
     }
 
@@ -656,7 +674,7 @@ mod tests {
         let store = ModelStore::open(dir.path().join("s")).expect("open");
         store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
         std::fs::remove_file(&mesh).expect("rm");
-        let p = store.load("part", &quick()).expect("load");
+        let p = store.load("part", Some(&quick())).expect("load");
         assert_eq!(p.rebuilt, None);
         assert!(p.model.body.mesh().is_ok());
         let listed = store.list().expect("list");
@@ -669,9 +687,25 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let store = ModelStore::open(dir.path()).expect("open");
         for bad in ["", ".hidden", "a/b", "../x", "sp ace"] {
-            assert!(matches!(store.load(bad, &quick()), Err(StoreError::BadName { .. })), "{bad}");
+            assert!(matches!(store.load(bad, Some(&quick())), Err(StoreError::BadName { .. })), "{bad}");
         }
-        assert!(matches!(store.load("absent", &quick()), Err(StoreError::UnknownModel { .. })));
+        assert!(matches!(store.load("absent", None), Err(StoreError::UnknownModel { .. })));
+    }
+
+    #[test]
+    fn an_older_format_version_is_rebuilt_from_its_source() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mesh = dir.path().join("part.stl");
+        write_box(&mesh, 40.0);
+        let store = ModelStore::open(dir.path()).expect("open");
+        store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
+        let path = store.path_of("part");
+        let mut bytes = std::fs::read(&path).expect("read");
+        bytes[8..12].copy_from_slice(&(FORMAT_VERSION + 7).to_le_bytes());
+        std::fs::write(&path, &bytes).expect("write");
+        let p = store.load("part", Some(&quick())).expect("load");
+        assert!(matches!(p.rebuilt, Some(Staleness::FormatVersion { .. })), "{:?}", p.rebuilt);
+        assert!(decode(&std::fs::read(&path).expect("read")).is_ok());
     }
 
     #[test]

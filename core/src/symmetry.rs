@@ -128,22 +128,32 @@ impl Probe {
         let x = s * p;
         let nx = s.rotation * n;
         let mut best = f64::INFINITY;
+        let mut facing_found = false;
         for nb in self.tree.knn(&x, 8) {
             let d = x - self.reference[nb.index];
             let rn = self.reference_normals[nb.index];
+            let facing = nx.dot(&rn);
+            if facing <= 0.0 {
+                continue;
+            }
+            facing_found = true;
             let normal_part = d.dot(&rn).abs();
             let tangential = (d.norm_squared() - normal_part * normal_part).max(0.0).sqrt();
-            let dev = if nx.dot(&rn) > 0.7 && tangential <= 2.0 * self.spacing {
-                normal_part
-            } else if nx.dot(&rn) > 0.0 {
-                d.norm()
-            } else {
-                // The far side of a thin wall is not a match.
-                d.norm().max(self.tolerance * 1.01)
-            };
-            best = best.min(dev);
+            best = best.min(if facing > 0.7 && tangential <= 2.0 * self.spacing { normal_part } else { d.norm() });
         }
-        best
+        if facing_found {
+            return best;
+        }
+        // Only opposite-facing surface close by (the far side of a thin wall,
+        // the other flank of a thread): the distance to the nearest surface
+        // that faces the same way, if there is one within tolerance.
+        self.tree
+            .within(&x, self.tolerance)
+            .iter()
+            .filter(|nb| nx.dot(&self.reference_normals[nb.index]) > 0.0)
+            .map(|nb| nb.distance)
+            .next()
+            .unwrap_or(self.tolerance * 1.01)
     }
 
     /// Quantile of the deviation of the rotated probes, metres;

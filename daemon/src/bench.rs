@@ -260,7 +260,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let mut warm = Vec::new();
         for _ in 0..reps.min(11) {
             let t = Instant::now();
-            let p = store.load(&name, &params)?;
+            let p = store.load(&name, Some(&params))?;
             warm.push(t.elapsed().as_secs_f64());
             anyhow::ensure!(p.rebuilt.is_none(), "warm load of {name} rebuilt the artifact");
         }

@@ -138,17 +138,23 @@ fn prepare(a: PrepareArgs) -> Result<()> {
 
 fn info(a: InfoArgs) -> Result<()> {
     let store = open_store(&a.store)?;
-    let params = PrepareParams::default();
     let t = Instant::now();
     let path = Path::new(&a.model);
     let prepared = if path.extension().and_then(|e| e.to_str()) == Some(EXTENSION) {
         let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         let name = path.file_stem().and_then(|s| s.to_str()).context("artifact path has no file name")?;
-        ModelStore::open(dir)?.load(name, &params)?
+        ModelStore::open(dir)?.load(name, None)?
     } else if path.is_file() {
-        store.prepare(path, None, a.units, &params)?
+        // Show the artifact already made from this very file, whatever its
+        // parameters; prepare it with the defaults otherwise.
+        let sha = zerobp_cad::load::sha256_hex(&std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?);
+        let name = zerobp_cad::store::default_name(path);
+        match store.load(&name, None) {
+            Ok(p) if p.model.header.source_sha256 == sha && p.model.header.units == a.units => p,
+            _ => store.prepare(path, None, a.units, &PrepareParams::default())?,
+        }
     } else {
-        store.load(&a.model, &params)?
+        store.load(&a.model, None)?
     };
     let s = Summary::of(&prepared, t.elapsed().as_secs_f64());
     if a.json {
