@@ -94,19 +94,10 @@ pub enum LoadError {
     NotAMesh { path: PathBuf, detail: String },
     /// The file looks like a mesh but is malformed.
     #[error("{path} is a malformed {format} file: {detail}; re-export it from the CAD tool")]
-    Malformed {
-        path: PathBuf,
-        format: MeshFormat,
-        detail: String,
-    },
+    Malformed { path: PathBuf, format: MeshFormat, detail: String },
     /// The file parsed but the geometry is unusable.
     #[error("{path} ({format}, read as {units}): {source}")]
-    Geometry {
-        path: PathBuf,
-        format: MeshFormat,
-        units: Units,
-        source: MeshError,
-    },
+    Geometry { path: PathBuf, format: MeshFormat, units: Units, source: MeshError },
 }
 
 /// A mesh read from a file, converted to metres.
@@ -128,10 +119,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 /// Reads, parses, converts to metres and validates a mesh file, including
 /// the plausible-size check.
 pub fn load_mesh(path: &Path, units: Units) -> Result<LoadedMesh, LoadError> {
-    let bytes = std::fs::read(path).map_err(|source| LoadError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| LoadError::Io { path: path.to_owned(), source })?;
     load_mesh_bytes(path, &bytes, units, SizeLimits::default())
 }
 
@@ -139,11 +127,7 @@ pub fn load_mesh(path: &Path, units: Units) -> Result<LoadedMesh, LoadError> {
 /// format by extension and in messages.
 pub fn load_mesh_bytes(path: &Path, bytes: &[u8], units: Units, limits: SizeLimits) -> Result<LoadedMesh, LoadError> {
     let format = detect_format(path, bytes)?;
-    let malformed = |detail: String| LoadError::Malformed {
-        path: path.to_owned(),
-        format,
-        detail,
-    };
+    let malformed = |detail: String| LoadError::Malformed { path: path.to_owned(), format, detail };
     let (vertices, triangles) = match format {
         MeshFormat::StlBinary | MeshFormat::StlAscii => parse_stl(bytes, format).map_err(malformed)?,
         MeshFormat::Ply => parse_ply(bytes).map_err(malformed)?,
@@ -151,20 +135,10 @@ pub fn load_mesh_bytes(path: &Path, bytes: &[u8], units: Units, limits: SizeLimi
     };
     let scale = units.to_metres();
     let vertices = vertices.into_iter().map(|v| v * scale).collect();
-    let geometry = |source| LoadError::Geometry {
-        path: path.to_owned(),
-        format,
-        units,
-        source,
-    };
+    let geometry = |source| LoadError::Geometry { path: path.to_owned(), format, units, source };
     let mesh = TriMesh::try_new(vertices, triangles).map_err(geometry)?;
     mesh.check_size(limits).map_err(geometry)?;
-    Ok(LoadedMesh {
-        mesh,
-        format,
-        units,
-        source_sha256: sha256_hex(bytes),
-    })
+    Ok(LoadedMesh { mesh, format, units, source_sha256: sha256_hex(bytes) })
 }
 
 fn binary_stl_len(bytes: &[u8]) -> Option<usize> {
@@ -175,10 +149,7 @@ fn binary_stl_len(bytes: &[u8]) -> Option<usize> {
 /// Picks the format from the extension, confirmed (or, without a known
 /// extension, decided) by the content.
 pub fn detect_format(path: &Path, bytes: &[u8]) -> Result<MeshFormat, LoadError> {
-    let not_a_mesh = |detail: &str| LoadError::NotAMesh {
-        path: path.to_owned(),
-        detail: detail.to_owned(),
-    };
+    let not_a_mesh = |detail: &str| LoadError::NotAMesh { path: path.to_owned(), detail: detail.to_owned() };
     if bytes.is_empty() {
         return Err(not_a_mesh("the file is empty"));
     }
@@ -247,16 +218,8 @@ fn parse_stl(bytes: &[u8], format: MeshFormat) -> Result<Parsed, String> {
         bytes
     };
     let mesh = stl_io::read_stl(&mut Cursor::new(data)).map_err(|e| e.to_string())?;
-    let vertices = mesh
-        .vertices
-        .iter()
-        .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-        .collect();
-    let triangles = mesh
-        .faces
-        .iter()
-        .map(|f| f.vertices.map(|i| i as u32))
-        .collect();
+    let vertices = mesh.vertices.iter().map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64)).collect();
+    let triangles = mesh.faces.iter().map(|f| f.vertices.map(|i| i as u32)).collect();
     Ok((vertices, triangles))
 }
 
@@ -264,9 +227,7 @@ fn parse_ply(bytes: &[u8]) -> Result<Parsed, String> {
     use ply_rs_bw::parser::Parser;
     use ply_rs_bw::ply::{DefaultElement, Property};
     let parser = Parser::<DefaultElement>::new();
-    let ply = parser
-        .read_ply(&mut BufReader::new(Cursor::new(bytes)))
-        .map_err(|e| format!("PLY parse error: {e}"))?;
+    let ply = parser.read_ply(&mut BufReader::new(Cursor::new(bytes))).map_err(|e| format!("PLY parse error: {e}"))?;
     let scalar = |p: &Property| -> Option<f64> {
         Some(match *p {
             Property::Char(v) => v as f64,
@@ -294,11 +255,7 @@ fn parse_ply(bytes: &[u8]) -> Result<Parsed, String> {
     let vertex_elements = ply.payload.get("vertex").ok_or("no 'vertex' element")?;
     let mut vertices = Vec::with_capacity(vertex_elements.len());
     for (i, v) in vertex_elements.iter().enumerate() {
-        let coord = |k: &str| {
-            v.get(k)
-                .and_then(scalar)
-                .ok_or_else(|| format!("vertex {i} has no numeric '{k}'"))
-        };
+        let coord = |k: &str| v.get(k).and_then(scalar).ok_or_else(|| format!("vertex {i} has no numeric '{k}'"));
         vertices.push(Point3::new(coord("x")?, coord("y")?, coord("z")?));
     }
     let faces = ply.payload.get("face").ok_or("no 'face' element (a point cloud, not a mesh)")?;
@@ -325,32 +282,17 @@ fn parse_ply(bytes: &[u8]) -> Result<Parsed, String> {
 }
 
 fn parse_obj(bytes: &[u8]) -> Result<Parsed, String> {
-    let options = tobj::LoadOptions {
-        triangulate: true,
-        single_index: true,
-        ..Default::default()
-    };
+    let options = tobj::LoadOptions { triangulate: true, single_index: true, ..Default::default() };
     // Materials are irrelevant for geometry; never touch other files.
-    let (models, _) = tobj::load_obj_buf(&mut BufReader::new(Cursor::new(bytes)), &options, |_| {
-        Ok((Vec::new(), Default::default()))
-    })
-    .map_err(|e| format!("OBJ parse error: {e}"))?;
+    let (models, _) =
+        tobj::load_obj_buf(&mut BufReader::new(Cursor::new(bytes)), &options, |_| Ok((Vec::new(), Default::default())))
+            .map_err(|e| format!("OBJ parse error: {e}"))?;
     let mut vertices = Vec::new();
     let mut triangles = Vec::new();
     for m in models {
         let offset = vertices.len() as u32;
-        vertices.extend(
-            m.mesh
-                .positions
-                .chunks_exact(3)
-                .map(|c| Point3::new(c[0] as f64, c[1] as f64, c[2] as f64)),
-        );
-        triangles.extend(
-            m.mesh
-                .indices
-                .chunks_exact(3)
-                .map(|c| [c[0] + offset, c[1] + offset, c[2] + offset]),
-        );
+        vertices.extend(m.mesh.positions.chunks_exact(3).map(|c| Point3::new(c[0] as f64, c[1] as f64, c[2] as f64)));
+        triangles.extend(m.mesh.indices.chunks_exact(3).map(|c| [c[0] + offset, c[1] + offset, c[2] + offset]));
     }
     Ok((vertices, triangles))
 }
@@ -410,18 +352,21 @@ mod tests {
     #[test]
     fn ascii_stl_and_units() {
         let s = "solid t\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 3 0 0\nvertex 0 3 0\nendloop\nendfacet\nendsolid t\n";
-        let m = load_mesh_bytes(Path::new("t.stl"), s.as_bytes(), Units::Centimetres, SizeLimits::default()).expect("loads");
+        let m = load_mesh_bytes(Path::new("t.stl"), s.as_bytes(), Units::Centimetres, SizeLimits::default())
+            .expect("loads");
         assert_eq!(m.format, MeshFormat::StlAscii);
         assert!((m.mesh.aabb().size().max() - 0.03).abs() < 1e-12);
         // The same numbers read as metres are a 3 m part: questioned.
-        let e = load_mesh_bytes(Path::new("t.stl"), s.as_bytes(), Units::Metres, SizeLimits::default()).expect_err("too big");
+        let e = load_mesh_bytes(Path::new("t.stl"), s.as_bytes(), Units::Metres, SizeLimits::default())
+            .expect_err("too big");
         assert!(e.to_string().contains("--units"), "{e}");
     }
 
     #[test]
     fn ply_ascii_polygons() {
         let s = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n10 0 0\n10 10 0\n0 10 0\n4 0 1 2 3\n";
-        let m = load_mesh_bytes(Path::new("q.ply"), s.as_bytes(), Units::Millimetres, SizeLimits::default()).expect("loads");
+        let m = load_mesh_bytes(Path::new("q.ply"), s.as_bytes(), Units::Millimetres, SizeLimits::default())
+            .expect("loads");
         assert_eq!(m.mesh.triangles().len(), 2);
         assert!((m.mesh.area() - 1e-4).abs() < 1e-12);
     }

@@ -23,10 +23,10 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use zerobp_core::mesh::{Aabb, SurfaceSamples, TriMesh};
-use zerobp_core::pyramid::{build_pyramid, Pyramid, PyramidError, PyramidParams};
-use zerobp_core::symmetry::{detect_symmetries, SymmetryParams, Symmetries};
+use zerobp_core::pyramid::{Pyramid, PyramidError, PyramidParams, build_pyramid};
+use zerobp_core::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
 
-use crate::load::{load_mesh_bytes, sha256_hex, LoadError, Units};
+use crate::load::{LoadError, Units, load_mesh_bytes, sha256_hex};
 
 /// Version of the artifact layout and of the meaning of its fields. Bump it
 /// whenever either changes: older artifacts are then rebuilt.
@@ -152,12 +152,7 @@ pub enum StoreError {
     #[error(
         "artifact {path} cannot be used ({reason}) and its source {source_path} cannot be read ({io}): restore the mesh file or run `zerobp cad prepare <mesh>` again"
     )]
-    SourceUnavailable {
-        path: PathBuf,
-        reason: Staleness,
-        source_path: PathBuf,
-        io: std::io::Error,
-    },
+    SourceUnavailable { path: PathBuf, reason: Staleness, source_path: PathBuf, io: std::io::Error },
     #[error("artifact {path} is corrupt beyond its header ({reason}): run `zerobp cad prepare <mesh>` again")]
     Unrecoverable { path: PathBuf, reason: Staleness },
     #[error("'{name}' is not a valid model name: use letters, digits, '-', '_' and '.', not starting with '.'")]
@@ -218,10 +213,7 @@ pub fn encode(model: &PreparedModel) -> Vec<u8> {
 pub fn decode_header(bytes: &[u8]) -> Result<(ArtifactHeader, usize), Staleness> {
     let (header, at, version) = parse_header(bytes)?;
     if version != FORMAT_VERSION {
-        return Err(Staleness::FormatVersion {
-            found: version,
-            expected: FORMAT_VERSION,
-        });
+        return Err(Staleness::FormatVersion { found: version, expected: FORMAT_VERSION });
     }
     Ok((header, at))
 }
@@ -235,7 +227,8 @@ fn parse_header(bytes: &[u8]) -> Result<(ArtifactHeader, usize, u32), Staleness>
     }
     let version = u32::from_le_bytes(take4(bytes, 8));
     let header_len = u32::from_le_bytes(take4(bytes, 12)) as usize;
-    let header_end = 16usize.checked_add(header_len).filter(|&e| e + 4 <= bytes.len()).ok_or_else(|| corrupt("truncated header"))?;
+    let header_end =
+        16usize.checked_add(header_len).filter(|&e| e + 4 <= bytes.len()).ok_or_else(|| corrupt("truncated header"))?;
     let header_bytes = &bytes[16..header_end];
     if crc32fast::hash(header_bytes) != u32::from_le_bytes(take4(bytes, header_end)) {
         return Err(corrupt("header checksum mismatch"));
@@ -254,10 +247,14 @@ fn parse_header(bytes: &[u8]) -> Result<(ArtifactHeader, usize, u32), Staleness>
 pub fn decode(bytes: &[u8]) -> Result<PreparedModel, Staleness> {
     let corrupt = |s: &str| Staleness::Corrupt(s.to_owned());
     let (header, at) = decode_header(bytes)?;
-    let len_bytes: [u8; 8] = bytes.get(at..at + 8).and_then(|s| s.try_into().ok()).ok_or_else(|| corrupt("truncated body"))?;
+    let len_bytes: [u8; 8] =
+        bytes.get(at..at + 8).and_then(|s| s.try_into().ok()).ok_or_else(|| corrupt("truncated body"))?;
     let body_len = u64::from_le_bytes(len_bytes) as usize;
     let start = at + 8;
-    let end = start.checked_add(body_len).filter(|&e| e + 4 == bytes.len()).ok_or_else(|| corrupt("truncated or over-long body"))?;
+    let end = start
+        .checked_add(body_len)
+        .filter(|&e| e + 4 == bytes.len())
+        .ok_or_else(|| corrupt("truncated or over-long body"))?;
     let body_bytes = &bytes[start..end];
     if crc32fast::hash(body_bytes) != u32::from_le_bytes(take4(bytes, end)) {
         return Err(corrupt("body checksum mismatch"));
@@ -280,10 +277,8 @@ fn take4(b: &[u8], at: usize) -> [u8; 4] {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let file_name = path.file_name().and_then(|n| n.to_str()).unwrap_or("artifact");
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.subsec_nanos())
-        .unwrap_or(0);
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     let tmp = dir.join(format!(".{file_name}.tmp-{}-{nanos}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -323,11 +318,7 @@ fn check_name(name: &str) -> Result<(), StoreError> {
         && !name.starts_with('.')
         && name.len() <= 128
         && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
-    if ok {
-        Ok(())
-    } else {
-        Err(StoreError::BadName { name: name.to_owned() })
-    }
+    if ok { Ok(()) } else { Err(StoreError::BadName { name: name.to_owned() }) }
 }
 
 /// Default artifact name for a mesh file: its file stem.
@@ -335,7 +326,9 @@ pub fn default_name(mesh_path: &Path) -> String {
     mesh_path
         .file_stem()
         .and_then(|s| s.to_str())
-        .map(|s| s.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' }).collect())
+        .map(|s| {
+            s.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' }).collect()
+        })
         .unwrap_or_else(|| "model".into())
 }
 
@@ -366,22 +359,14 @@ impl ModelStore {
     ) -> Result<Prepared, StoreError> {
         let name = name.map(str::to_owned).unwrap_or_else(|| default_name(mesh_path));
         check_name(&name)?;
-        let source = std::fs::read(mesh_path).map_err(|source| LoadError::Io {
-            path: mesh_path.to_owned(),
-            source,
-        })?;
+        let source = std::fs::read(mesh_path).map_err(|source| LoadError::Io { path: mesh_path.to_owned(), source })?;
         let path = self.path_of(&name);
         let staleness = match std::fs::read(&path) {
             Err(_) => Staleness::Missing,
             Ok(bytes) => match decode(&bytes) {
                 Ok(model) => match freshness(&model.header, &sha256_hex(&source), params, units) {
                     None => {
-                        return Ok(Prepared {
-                            model,
-                            path,
-                            rebuilt: None,
-                            artifact_bytes: bytes.len() as u64,
-                        });
+                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                     }
                     Some(s) => s,
                 },
@@ -399,10 +384,8 @@ impl ModelStore {
     pub fn load(&self, name: &str, required: Option<&PrepareParams>) -> Result<Prepared, StoreError> {
         check_name(name)?;
         let path = self.path_of(name);
-        let bytes = std::fs::read(&path).map_err(|_| StoreError::UnknownModel {
-            name: name.to_owned(),
-            dir: self.dir.clone(),
-        })?;
+        let bytes = std::fs::read(&path)
+            .map_err(|_| StoreError::UnknownModel { name: name.to_owned(), dir: self.dir.clone() })?;
         let (header, reason) = match decode(&bytes) {
             Ok(model) => {
                 let params = required.cloned().unwrap_or_else(|| model.header.params.clone());
@@ -410,24 +393,19 @@ impl ModelStore {
                 let Ok(source) = std::fs::read(&model.header.source_path) else {
                     let now = params_hash(&params, model.header.units);
                     if model.header.params_hash == now {
-                        return Ok(Prepared {
-                            model,
-                            path,
-                            rebuilt: None,
-                            artifact_bytes: bytes.len() as u64,
-                        });
+                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                     }
                     let was = model.header.params_hash.clone();
-                    return self.rebuild_from_header(&path, model.header, &params, Staleness::ParamsChanged { was, now });
+                    return self.rebuild_from_header(
+                        &path,
+                        model.header,
+                        &params,
+                        Staleness::ParamsChanged { was, now },
+                    );
                 };
                 match freshness(&model.header, &sha256_hex(&source), &params, model.header.units) {
                     None => {
-                        return Ok(Prepared {
-                            model,
-                            path,
-                            rebuilt: None,
-                            artifact_bytes: bytes.len() as u64,
-                        });
+                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                     }
                     Some(reason) => (model.header, reason),
                 }
@@ -470,10 +448,8 @@ impl ModelStore {
             tracing::warn!(model = name, %reason, "rebuilding prepared model");
         }
         let loaded = load_mesh_bytes(mesh_path, source, units, Default::default())?;
-        let body = prepare_body(&loaded.mesh, params).map_err(|source| StoreError::Pyramid {
-            path: mesh_path.to_owned(),
-            source,
-        })?;
+        let body = prepare_body(&loaded.mesh, params)
+            .map_err(|source| StoreError::Pyramid { path: mesh_path.to_owned(), source })?;
         let source_path = std::path::absolute(mesh_path).unwrap_or_else(|_| mesh_path.to_owned());
         let model = PreparedModel {
             header: ArtifactHeader {
@@ -495,12 +471,7 @@ impl ModelStore {
         let bytes = encode(&model);
         let path = self.path_of(name);
         write_atomic(&path, &bytes).map_err(|source| StoreError::Write { path: path.clone(), source })?;
-        Ok(Prepared {
-            model,
-            path,
-            rebuilt: Some(reason),
-            artifact_bytes: bytes.len() as u64,
-        })
+        Ok(Prepared { model, path, rebuilt: Some(reason), artifact_bytes: bytes.len() as u64 })
     }
 
     /// Every artifact in the store with its state; never modifies anything.
@@ -515,16 +486,11 @@ impl ModelStore {
             let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
             let bytes = std::fs::read(&path).unwrap_or_default();
             let status = decode(&bytes);
-            let source_matches = status.as_ref().ok().map(|m| {
-                std::fs::read(&m.header.source_path).is_ok_and(|s| sha256_hex(&s) == m.header.source_sha256)
-            });
-            out.push(ListEntry {
-                name,
-                path,
-                bytes: bytes.len() as u64,
-                status,
-                source_matches,
-            });
+            let source_matches = status
+                .as_ref()
+                .ok()
+                .map(|m| std::fs::read(&m.header.source_path).is_ok_and(|s| sha256_hex(&s) == m.header.source_sha256));
+            out.push(ListEntry { name, path, bytes: bytes.len() as u64, status, source_matches });
         }
         out.sort_by(|a, b| a.name.cmp(&b.name));
         Ok(out)
@@ -535,16 +501,10 @@ impl ModelStore {
 /// does not.
 fn freshness(header: &ArtifactHeader, source_sha256: &str, params: &PrepareParams, units: Units) -> Option<Staleness> {
     if header.source_sha256 != source_sha256 {
-        return Some(Staleness::SourceChanged {
-            was: header.source_sha256.clone(),
-            now: source_sha256.to_owned(),
-        });
+        return Some(Staleness::SourceChanged { was: header.source_sha256.clone(), now: source_sha256.to_owned() });
     }
     let now = params_hash(params, units);
-    (header.params_hash != now).then(|| Staleness::ParamsChanged {
-        was: header.params_hash.clone(),
-        now,
-    })
+    (header.params_hash != now).then(|| Staleness::ParamsChanged { was: header.params_hash.clone(), now })
 }
 
 /// The header of an artifact whose body is damaged or of another format

@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
-use zerobp_cad::load::{load_mesh, load_mesh_bytes, MeshFormat, Units};
+use zerobp_cad::load::{MeshFormat, Units, load_mesh, load_mesh_bytes};
 use zerobp_core::mesh::{SizeLimits, TriMesh};
-use zerobp_core::symmetry::{detect_symmetries, SymmetryParams};
+use zerobp_core::symmetry::{SymmetryParams, detect_symmetries};
 
 fn parts_dir() -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts");
@@ -26,11 +26,8 @@ fn part(name: &str) -> PathBuf {
 fn all_parts() -> Vec<PathBuf> {
     let mut v = Vec::new();
     for sub in ["itodd", "sileane"] {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(parts_dir().join(sub))
-            .expect("read parts dir")
-            .flatten()
-            .map(|e| e.path())
-            .collect();
+        let mut files: Vec<PathBuf> =
+            std::fs::read_dir(parts_dir().join(sub)).expect("read parts dir").flatten().map(|e| e.path()).collect();
         files.sort();
         v.extend(files);
     }
@@ -160,7 +157,10 @@ fn malformed_real_parts_are_named_and_explained() {
     let lim = SizeLimits::default();
     let truncated = load_mesh_bytes(Path::new("obj_01_cut.stl"), &bytes[..bytes.len() / 2], Units::Millimetres, lim)
         .expect_err("truncated");
-    assert!(truncated.to_string().contains("obj_01_cut.stl") && truncated.to_string().contains("truncated"), "{truncated}");
+    assert!(
+        truncated.to_string().contains("obj_01_cut.stl") && truncated.to_string().contains("truncated"),
+        "{truncated}"
+    );
     let metres = load_mesh(&path, Units::Metres).expect_err("64 m part");
     assert!(metres.to_string().contains("obj_01.stl") && metres.to_string().contains("--units"), "{metres}");
     let missing = load_mesh(&part("itodd/obj_99.stl"), Units::Millimetres).expect_err("missing");
@@ -203,10 +203,7 @@ fn a_thread_is_round_at_a_looser_tolerance() {
     // not round, at 1 %; a user who wants it treated as a body of revolution
     // raises the tolerance.
     let m = load_mesh(&part("itodd/obj_23.stl"), Units::Millimetres).expect("loads").mesh;
-    let loose = SymmetryParams {
-        tolerance_frac: 0.04,
-        ..SymmetryParams::default()
-    };
+    let loose = SymmetryParams { tolerance_frac: 0.04, ..SymmetryParams::default() };
     let s = detect_symmetries(&m, &loose);
     assert!(!s.is_asymmetric(), "{}", s.summary());
 }

@@ -68,14 +68,7 @@ impl Intrinsics {
 
     /// ROBI's Ensenso N35 depth camera (the default of `zerobp synth`).
     pub fn ensenso_n35() -> Self {
-        Self {
-            width: 1280,
-            height: 1024,
-            fx: 1083.097,
-            fy: 1083.097,
-            cx: 379.33,
-            cy: 509.44,
-        }
+        Self { width: 1280, height: 1024, fx: 1083.097, fy: 1083.097, cx: 379.33, cy: 509.44 }
     }
 
     /// BOP's row-major `cam_K`.

@@ -48,11 +48,7 @@ pub fn voxel_subsample(points: &[Point3<f64>], voxel_m: f64) -> Result<VoxelSubs
             assignment.push(u32::MAX);
             continue;
         }
-        let key = (
-            (p.x * inv).floor() as i64,
-            (p.y * inv).floor() as i64,
-            (p.z * inv).floor() as i64,
-        );
+        let key = ((p.x * inv).floor() as i64, (p.y * inv).floor() as i64, (p.z * inv).floor() as i64);
         let next = sums.len() as u32;
         let idx = *index_of.entry(key).or_insert(next);
         if idx == next {
@@ -73,11 +69,7 @@ pub fn voxel_subsample(points: &[Point3<f64>], voxel_m: f64) -> Result<VoxelSubs
 /// `points`: N×3 in any frame, metres; `viewpoint` in the same frame. A point
 /// whose neighbourhood is degenerate (all neighbours coincident) gets the
 /// direction to the viewpoint, so the output always holds N unit vectors.
-pub fn normals_pca(
-    points: &[Point3<f64>],
-    k: usize,
-    viewpoint: &Point3<f64>,
-) -> Result<Vec<Vector3<f64>>, CloudError> {
+pub fn normals_pca(points: &[Point3<f64>], k: usize, viewpoint: &Point3<f64>) -> Result<Vec<Vector3<f64>>, CloudError> {
     if k < 3 {
         return Err(CloudError::TooFewNeighbours { k });
     }
@@ -156,11 +148,7 @@ pub fn farthest_point_sample(points: &[Point3<f64>], count: usize, start: usize)
 }
 
 pub(crate) fn check_length(name: &'static str, value: f64) -> Result<(), CloudError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(())
-    } else {
-        Err(CloudError::InvalidLength { name, value })
-    }
+    if value.is_finite() && value > 0.0 { Ok(()) } else { Err(CloudError::InvalidLength { name, value }) }
 }
 
 #[cfg(test)]

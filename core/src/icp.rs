@@ -36,7 +36,11 @@ impl RobustKernel {
         match *self {
             RobustKernel::L2 => 0.5 * a * a,
             RobustKernel::Huber { scale_m: k } => {
-                if a <= k { 0.5 * a * a } else { k * (a - 0.5 * k) }
+                if a <= k {
+                    0.5 * a * a
+                } else {
+                    k * (a - 0.5 * k)
+                }
             }
             RobustKernel::Tukey { scale_m: c } => {
                 let c2 = c * c / 6.0;
@@ -52,10 +56,18 @@ impl RobustKernel {
         match *self {
             RobustKernel::L2 => 1.0,
             RobustKernel::Huber { scale_m: k } => {
-                if a <= k { 1.0 } else { k / a }
+                if a <= k {
+                    1.0
+                } else {
+                    k / a
+                }
             }
             RobustKernel::Tukey { scale_m: c } => {
-                if a >= c { 0.0 } else { (1.0 - (a / c).powi(2)).powi(2) }
+                if a >= c {
+                    0.0
+                } else {
+                    (1.0 - (a / c).powi(2)).powi(2)
+                }
             }
             RobustKernel::Cauchy { scale_m: c } => 1.0 / (1.0 + (a / c).powi(2)),
         }
@@ -93,9 +105,7 @@ impl IcpParams {
         Self {
             max_iterations: 40,
             max_correspondence_m: 0.1 * diameter_m,
-            kernel: RobustKernel::Tukey {
-                scale_m: 0.02 * diameter_m,
-            },
+            kernel: RobustKernel::Tukey { scale_m: 0.02 * diameter_m },
             min_step_rotation_rad: 1e-5,
             min_step_translation_m: 1e-7,
             min_correspondences: 6,
@@ -149,12 +159,10 @@ pub enum IcpError {
     EmptyCloud { which: &'static str },
     #[error("target has {points} points but {normals} normals")]
     NormalsMismatch { points: usize, normals: usize },
-    #[error("{found} correspondences within {max_correspondence_m} m at the initial pose, at least {required} required")]
-    TooFewCorrespondences {
-        found: usize,
-        required: usize,
-        max_correspondence_m: f64,
-    },
+    #[error(
+        "{found} correspondences within {max_correspondence_m} m at the initial pose, at least {required} required"
+    )]
+    TooFewCorrespondences { found: usize, required: usize, max_correspondence_m: f64 },
     #[error("invalid ICP parameter {name}: {value}")]
     InvalidParameter { name: &'static str, value: f64 },
 }
@@ -175,16 +183,9 @@ impl<'a> PlaneTarget<'a> {
             return Err(IcpError::EmptyCloud { which: "target" });
         }
         if points.len() != normals.len() {
-            return Err(IcpError::NormalsMismatch {
-                points: points.len(),
-                normals: normals.len(),
-            });
+            return Err(IcpError::NormalsMismatch { points: points.len(), normals: normals.len() });
         }
-        Ok(Self {
-            points,
-            normals,
-            tree: KdTree3::new(points),
-        })
+        Ok(Self { points, normals, tree: KdTree3::new(points) })
     }
 }
 
@@ -209,10 +210,7 @@ fn evaluate(source: &[Point3<f64>], target: &PlaneTarget<'_>, pose: &Rigid3, p: 
             _ => cost += cap,
         }
     }
-    Evaluation {
-        cost: cost / source.len() as f64,
-        pairs,
-    }
+    Evaluation { cost: cost / source.len() as f64, pairs }
 }
 
 /// Refines `target_from_source` so that `source` (N×3, source frame, metres)
@@ -228,26 +226,16 @@ pub fn icp_point_to_plane(
     }
     let d_max = params.max_correspondence_m;
     if !(d_max.is_finite() && d_max > 0.0) {
-        return Err(IcpError::InvalidParameter {
-            name: "max_correspondence_m",
-            value: d_max,
-        });
+        return Err(IcpError::InvalidParameter { name: "max_correspondence_m", value: d_max });
     }
     if let Some(s) = params.kernel.scale().filter(|s| !(s.is_finite() && *s > 0.0)) {
-        return Err(IcpError::InvalidParameter {
-            name: "kernel scale_m",
-            value: s,
-        });
+        return Err(IcpError::InvalidParameter { name: "kernel scale_m", value: s });
     }
     let required = params.min_correspondences.max(6);
     let mut pose = *initial_target_from_source;
     let mut eval = evaluate(source, target, &pose, params);
     if eval.pairs.len() < required {
-        return Err(IcpError::TooFewCorrespondences {
-            found: eval.pairs.len(),
-            required,
-            max_correspondence_m: d_max,
-        });
+        return Err(IcpError::TooFewCorrespondences { found: eval.pairs.len(), required, max_correspondence_m: d_max });
     }
     let mut history = vec![eval.cost];
     let mut stop = IcpStop::MaxIterations;
@@ -334,14 +322,7 @@ fn gauss_newton_step(
         }
         let x = pose * source[i] - pivot;
         let n = target.normals[j];
-        let jac = Vector6::new(
-            x.y * n.z - x.z * n.y,
-            x.z * n.x - x.x * n.z,
-            x.x * n.y - x.y * n.x,
-            n.x,
-            n.y,
-            n.z,
-        );
+        let jac = Vector6::new(x.y * n.z - x.z * n.y, x.z * n.x - x.x * n.z, x.x * n.y - x.y * n.x, n.x, n.y, n.z);
         h += w * jac * jac.transpose();
         g += w * r * jac;
         total_w += w;
@@ -359,13 +340,7 @@ fn gauss_newton_step(
     if !delta.iter().all(|d| d.is_finite()) {
         return None;
     }
-    Some(Step {
-        rotation_rad: omega.norm(),
-        translation_m: v.norm(),
-        omega,
-        v,
-        pivot,
-    })
+    Some(Step { rotation_rad: omega.norm(), translation_m: v.norm(), omega, v, pivot })
 }
 
 #[cfg(test)]
@@ -448,8 +423,13 @@ mod tests {
     fn reports_convergence_and_residual() {
         let (source, target, d) = setup();
         let plane = PlaneTarget::new(&target.points, &target.normals).expect("valid");
-        let report = icp_point_to_plane(&source, &plane, &offset([0.05, 0.0, 0.02], [0.002, 0.0, 0.0]), &IcpParams::for_diameter(d))
-            .expect("runs");
+        let report = icp_point_to_plane(
+            &source,
+            &plane,
+            &offset([0.05, 0.0, 0.02], [0.002, 0.0, 0.0]),
+            &IcpParams::for_diameter(d),
+        )
+        .expect("runs");
         assert!(report.converged(), "{report:?}");
         assert!(report.inlier_fraction > 0.99);
         // Residuals near edges (nearest target sample on the neighbouring
@@ -457,7 +437,9 @@ mod tests {
         // exact to a few micrometres.
         assert!(report.inlier_rmse_m < 5e-4, "{report:?}");
         assert!(crate::transform::translation_error(&report.target_from_source, &Rigid3::identity()) < 5e-5);
-        assert!(crate::transform::rotation_error(&report.target_from_source, &Rigid3::identity()) < 0.01f64.to_radians());
+        assert!(
+            crate::transform::rotation_error(&report.target_from_source, &Rigid3::identity()) < 0.01f64.to_radians()
+        );
     }
 
     #[test]

@@ -25,6 +25,8 @@
 //! | [`symmetry`] | discrete and continuous rotational symmetries |
 //! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
 
+#![deny(clippy::disallowed_methods, clippy::disallowed_types)]
+
 pub mod cloud;
 pub mod icp;
 pub mod mesh;

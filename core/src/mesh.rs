@@ -24,25 +24,14 @@ pub enum MeshError {
     NonFiniteVertex { index: usize, x: f64, y: f64, z: f64 },
     /// A triangle refers to a vertex that does not exist.
     #[error("triangle {triangle} refers to vertex {index}, but there are only {vertices}")]
-    IndexOutOfRange {
-        triangle: usize,
-        index: u32,
-        vertices: usize,
-    },
+    IndexOutOfRange { triangle: usize, index: u32, vertices: usize },
     /// Every triangle is degenerate: nothing to sample.
     #[error("all {triangles} triangles have zero area")]
     ZeroArea { triangles: usize },
     /// The largest bounding-box side is outside the plausible range for a
     /// bin-picking part.
-    #[error(
-        "part is {size_m:.6} m across, outside the plausible {min_m} m to {max_m} m: {hint}"
-    )]
-    ImplausibleSize {
-        size_m: f64,
-        min_m: f64,
-        max_m: f64,
-        hint: &'static str,
-    },
+    #[error("part is {size_m:.6} m across, outside the plausible {min_m} m to {max_m} m: {hint}")]
+    ImplausibleSize { size_m: f64, min_m: f64, max_m: f64, hint: &'static str },
 }
 
 /// Axis-aligned bounding box, metres.
@@ -84,10 +73,7 @@ impl Default for SizeLimits {
     /// 1 mm to 2 m: a part outside this range almost always means a file in
     /// metres read as millimetres, or the other way round.
     fn default() -> Self {
-        Self {
-            min_m: 0.001,
-            max_m: 2.0,
-        }
+        Self { min_m: 0.001, max_m: 2.0 }
     }
 }
 
@@ -113,33 +99,19 @@ impl TriMesh {
     /// exports often have slivers) as long as the total area is positive.
     pub fn try_new(vertices: Vec<Point3<f64>>, triangles: Vec<[u32; 3]>) -> Result<Self, MeshError> {
         if vertices.is_empty() || triangles.is_empty() {
-            return Err(MeshError::Empty {
-                vertices: vertices.len(),
-                triangles: triangles.len(),
-            });
+            return Err(MeshError::Empty { vertices: vertices.len(), triangles: triangles.len() });
         }
         if let Some((index, v)) = vertices.iter().enumerate().find(|(_, v)| !v.coords.iter().all(|c| c.is_finite())) {
-            return Err(MeshError::NonFiniteVertex {
-                index,
-                x: v.x,
-                y: v.y,
-                z: v.z,
-            });
+            return Err(MeshError::NonFiniteVertex { index, x: v.x, y: v.y, z: v.z });
         }
         for (t, tri) in triangles.iter().enumerate() {
             if let Some(&index) = tri.iter().find(|&&i| i as usize >= vertices.len()) {
-                return Err(MeshError::IndexOutOfRange {
-                    triangle: t,
-                    index,
-                    vertices: vertices.len(),
-                });
+                return Err(MeshError::IndexOutOfRange { triangle: t, index, vertices: vertices.len() });
             }
         }
         let mesh = Self { vertices, triangles };
         if mesh.area() <= 0.0 {
-            return Err(MeshError::ZeroArea {
-                triangles: mesh.triangles.len(),
-            });
+            return Err(MeshError::ZeroArea { triangles: mesh.triangles.len() });
         }
         Ok(mesh)
     }
@@ -162,12 +134,7 @@ impl TriMesh {
         } else {
             return Ok(());
         };
-        Err(MeshError::ImplausibleSize {
-            size_m,
-            min_m: limits.min_m,
-            max_m: limits.max_m,
-            hint,
-        })
+        Err(MeshError::ImplausibleSize { size_m, min_m: limits.min_m, max_m: limits.max_m, hint })
     }
 
     fn corners(&self, t: &[u32; 3]) -> [Point3<f64>; 3] {
@@ -187,10 +154,7 @@ impl TriMesh {
 
     pub fn aabb(&self) -> Aabb {
         // A validated mesh has at least one vertex.
-        Aabb::of(&self.vertices).unwrap_or(Aabb {
-            min: Point3::origin(),
-            max: Point3::origin(),
-        })
+        Aabb::of(&self.vertices).unwrap_or(Aabb { min: Point3::origin(), max: Point3::origin() })
     }
 
     /// Area-weighted centroid of the surface (not of the solid), metres.
@@ -215,8 +179,7 @@ impl TriMesh {
     /// nearly all pairs while staying exact.
     pub fn diameter(&self) -> f64 {
         let c = self.aabb().center();
-        let mut by_radius: Vec<(f64, Point3<f64>)> =
-            self.vertices.iter().map(|v| ((v - c).norm(), *v)).collect();
+        let mut by_radius: Vec<(f64, Point3<f64>)> = self.vertices.iter().map(|v| ((v - c).norm(), *v)).collect();
         by_radius.sort_by(|a, b| b.0.total_cmp(&a.0));
         by_radius.dedup_by(|a, b| a.1 == b.1);
         let mut best2 = 0.0f64;
@@ -269,18 +232,12 @@ impl TriMesh {
 
     /// The mesh with every vertex mapped by `a_from_model`.
     pub fn transformed(&self, a_from_model: &crate::transform::Rigid3) -> Self {
-        Self {
-            vertices: self.vertices.iter().map(|v| a_from_model * v).collect(),
-            triangles: self.triangles.clone(),
-        }
+        Self { vertices: self.vertices.iter().map(|v| a_from_model * v).collect(), triangles: self.triangles.clone() }
     }
 
     /// The mesh with every vertex multiplied by `factor` (unit conversion).
     pub fn scaled(&self, factor: f64) -> Self {
-        Self {
-            vertices: self.vertices.iter().map(|v| v * factor).collect(),
-            triangles: self.triangles.clone(),
-        }
+        Self { vertices: self.vertices.iter().map(|v| v * factor).collect(), triangles: self.triangles.clone() }
     }
 
     /// Appends another mesh (composite parts, scenes).
@@ -297,11 +254,7 @@ impl TriMesh {
     /// Panics if the box has zero extent on an axis (a bug in the caller).
     pub fn cuboid(min: Point3<f64>, max: Point3<f64>) -> Self {
         let v = |x: bool, y: bool, z: bool| {
-            Point3::new(
-                if x { max.x } else { min.x },
-                if y { max.y } else { min.y },
-                if z { max.z } else { min.z },
-            )
+            Point3::new(if x { max.x } else { min.x }, if y { max.y } else { min.y }, if z { max.z } else { min.z })
         };
         let vertices = vec![
             v(false, false, false),
@@ -314,12 +267,18 @@ impl TriMesh {
             v(false, true, true),
         ];
         let triangles = vec![
-            [0, 2, 1], [0, 3, 2], // -z
-            [4, 5, 6], [4, 6, 7], // +z
-            [0, 1, 5], [0, 5, 4], // -y
-            [2, 3, 7], [2, 7, 6], // +y
-            [1, 2, 6], [1, 6, 5], // +x
-            [0, 4, 7], [0, 7, 3], // -x
+            [0, 2, 1],
+            [0, 3, 2], // -z
+            [4, 5, 6],
+            [4, 6, 7], // +z
+            [0, 1, 5],
+            [0, 5, 4], // -y
+            [2, 3, 7],
+            [2, 7, 6], // +y
+            [1, 2, 6],
+            [1, 6, 5], // +x
+            [0, 4, 7],
+            [0, 7, 3], // -x
         ];
         match Self::try_new(vertices, triangles) {
             Ok(m) => m,
@@ -350,9 +309,8 @@ mod tests {
     #[test]
     fn diameter_matches_brute_force() {
         let mut rng = SplitMix64::new(4);
-        let vertices: Vec<_> = (0..600)
-            .map(|_| Point3::new(rng.normal(), 0.3 * rng.normal(), 0.1 * rng.next_f64()))
-            .collect();
+        let vertices: Vec<_> =
+            (0..600).map(|_| Point3::new(rng.normal(), 0.3 * rng.normal(), 0.1 * rng.next_f64())).collect();
         let triangles: Vec<_> = (0..200u32).map(|i| [3 * i, 3 * i + 1, 3 * i + 2]).collect();
         let m = TriMesh::try_new(vertices.clone(), triangles).expect("valid");
         let mut brute = 0.0f64;
@@ -371,10 +329,8 @@ mod tests {
         assert_eq!(s.points.len(), 5000);
         let c = Point3::new(0.015, 0.01, 0.005);
         for (p, n) in s.points.iter().zip(&s.normals) {
-            let on_face = [p.x, p.y, p.z]
-                .iter()
-                .zip([0.03, 0.02, 0.01])
-                .any(|(v, hi)| v.abs() < 1e-12 || (v - hi).abs() < 1e-12);
+            let on_face =
+                [p.x, p.y, p.z].iter().zip([0.03, 0.02, 0.01]).any(|(v, hi)| v.abs() < 1e-12 || (v - hi).abs() < 1e-12);
             assert!(on_face, "{p} not on a face");
             assert!((p - c).dot(n) > 0.0, "normal points inward at {p}");
         }
@@ -395,10 +351,7 @@ mod tests {
         let flat = vec![p(0., 0., 0.), p(1., 0., 0.), p(2., 0., 0.)];
         assert!(matches!(TriMesh::try_new(flat, tri), Err(MeshError::ZeroArea { triangles: 1 })));
         let ok = vec![p(0., 0., 0.), p(1., 0., 0.), p(0., 1., 0.)];
-        assert!(matches!(
-            TriMesh::try_new(ok, vec![[0, 1, 3]]),
-            Err(MeshError::IndexOutOfRange { index: 3, .. })
-        ));
+        assert!(matches!(TriMesh::try_new(ok, vec![[0, 1, 3]]), Err(MeshError::IndexOutOfRange { index: 3, .. })));
         let huge = unit_box().scaled(1000.0);
         assert!(matches!(huge.check_size(SizeLimits::default()), Err(MeshError::ImplausibleSize { .. })));
         let tiny = unit_box().scaled(0.001);

@@ -14,7 +14,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::cloud::{voxel_subsample, CloudError};
+use crate::cloud::{CloudError, voxel_subsample};
 use crate::spatial::KdTree3;
 
 /// Settings of the pyramid. The defaults follow GeoTransformer's
@@ -33,11 +33,7 @@ pub struct PyramidParams {
 
 impl Default for PyramidParams {
     fn default() -> Self {
-        Self {
-            first_voxel_frac: 0.025,
-            radius_factor: 2.5,
-            neighbour_limits: vec![24, 28, 28],
-        }
+        Self { first_voxel_frac: 0.025, radius_factor: 2.5, neighbour_limits: vec![24, 28, 28] }
     }
 }
 
@@ -121,15 +117,7 @@ pub fn radius_neighbours(
     }
     counts.sort_unstable();
     let p80 = counts.get(counts.len() * 8 / 10).copied().unwrap_or(0);
-    (
-        PaddedIndices {
-            rows: queries.len(),
-            width,
-            pad,
-            data,
-        },
-        p80,
-    )
+    (PaddedIndices { rows: queries.len(), width, pad, data }, p80)
 }
 
 /// Builds the pyramid over `points` (a dense surface sample or a scene

@@ -42,10 +42,7 @@ impl KdTree3 {
             // Only fails when the index overflows u32 (> 4 G points).
             ImmutableKdTree::new_from_slice(&coords).ok()
         };
-        Self {
-            tree,
-            len: points.len(),
-        }
+        Self { tree, len: points.len() }
     }
 
     pub fn len(&self) -> usize {
@@ -59,14 +56,8 @@ impl KdTree3 {
     /// The closest indexed point, if any.
     pub fn nearest(&self, query: &Point3<f64>) -> Option<Neighbour> {
         let tree = self.tree.as_ref()?;
-        let r = tree
-            .query(&[query.x, query.y, query.z])
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        Some(Neighbour {
-            index: r.item as usize,
-            distance: r.distance.sqrt(),
-        })
+        let r = tree.query(&[query.x, query.y, query.z]).nearest_one::<SquaredEuclidean<f64>>().execute();
+        Some(Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
     }
 
     /// The `k` closest points, nearest first.
@@ -79,10 +70,7 @@ impl KdTree3 {
             .nearest_n::<SquaredEuclidean<f64>>(k)
             .execute()
             .into_iter()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                distance: r.distance.sqrt(),
-            })
+            .map(|r| Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
             .collect();
         sort_neighbours(&mut out);
         out
@@ -99,10 +87,7 @@ impl KdTree3 {
             .unsorted()
             .execute()
             .into_iter()
-            .map(|r| Neighbour {
-                index: r.item as usize,
-                distance: r.distance.sqrt(),
-            })
+            .map(|r| Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
             .collect();
         sort_neighbours(&mut out);
         out
@@ -116,14 +101,8 @@ fn sort_neighbours(v: &mut [Neighbour]) {
 /// Brute-force k nearest neighbours: the reference the tree is tested and
 /// benchmarked against.
 pub fn knn_brute_force(points: &[Point3<f64>], query: &Point3<f64>, k: usize) -> Vec<Neighbour> {
-    let mut all: Vec<Neighbour> = points
-        .iter()
-        .enumerate()
-        .map(|(index, p)| Neighbour {
-            index,
-            distance: (p - query).norm(),
-        })
-        .collect();
+    let mut all: Vec<Neighbour> =
+        points.iter().enumerate().map(|(index, p)| Neighbour { index, distance: (p - query).norm() }).collect();
     sort_neighbours(&mut all);
     all.truncate(k);
     all

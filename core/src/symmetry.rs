@@ -245,26 +245,15 @@ pub fn detect_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> Symmetries 
     let main = distinct.unwrap_or_else(|| (0..3).max_by_key(|&k| (orders[k].rank(), 3 - k)).unwrap_or(0));
     let axis = axes[main];
     let flip = match distinct {
-        Some(k) => in_plane_two_fold_axes(&probe, &axes[(k + 1) % 3], &axes[(k + 2) % 3], &centroid)
-            .into_iter()
-            .next(),
-        None => (1..3)
-            .map(|d| (main + d) % 3)
-            .find(|&k| orders[k] == AxisOrder::Discrete(2))
-            .map(|k| axes[k]),
+        Some(k) => in_plane_two_fold_axes(&probe, &axes[(k + 1) % 3], &axes[(k + 2) % 3], &centroid).into_iter().next(),
+        None => (1..3).map(|d| (main + d) % 3).find(|&k| orders[k] == AxisOrder::Discrete(2)).map(|k| axes[k]),
     };
     let half_turn = std::f64::consts::PI;
     match orders[main] {
         AxisOrder::Continuous => Symmetries {
-            continuous: vec![ContinuousSymmetry {
-                axis,
-                point: centroid,
-            }],
+            continuous: vec![ContinuousSymmetry { axis, point: centroid }],
             // BOP lists the flip of a body of revolution as one discrete element.
-            discrete: flip
-                .map(|f| rotation_about(&f, &centroid, half_turn))
-                .into_iter()
-                .collect(),
+            discrete: flip.map(|f| rotation_about(&f, &centroid, half_turn)).into_iter().collect(),
         },
         AxisOrder::Discrete(n) => Symmetries {
             continuous: Vec::new(),
@@ -280,14 +269,16 @@ pub fn detect_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> Symmetries 
 /// `flip` axis the n flips of D_n at angles πk/n from it. Built in closed form
 /// so that the group is exact, not accumulated from noisy products.
 fn dihedral_or_cyclic(axis: &Vector3<f64>, n: u32, flip: Option<&Vector3<f64>>, c: &Point3<f64>) -> Vec<Rigid3> {
-    let mut out: Vec<Rigid3> = (1..n)
-        .map(|k| rotation_about(axis, c, std::f64::consts::TAU * k as f64 / n as f64))
-        .collect();
+    let mut out: Vec<Rigid3> =
+        (1..n).map(|k| rotation_about(axis, c, std::f64::consts::TAU * k as f64 / n as f64)).collect();
     if let Some(f) = flip {
         // Make the flip axis exactly perpendicular to the main axis.
         let f = (f - axis * axis.dot(f)).normalize();
         for k in 0..n {
-            let turn = UnitQuaternion::from_axis_angle(&Unit::new_normalize(*axis), std::f64::consts::PI * k as f64 / n as f64);
+            let turn = UnitQuaternion::from_axis_angle(
+                &Unit::new_normalize(*axis),
+                std::f64::consts::PI * k as f64 / n as f64,
+            );
             out.push(rotation_about(&(turn * f), c, std::f64::consts::PI));
         }
     }
@@ -304,11 +295,7 @@ fn detect_isotropic(mesh: &TriMesh, probe: &Probe, centroid: &Point3<f64>, max_o
     let v = mesh.vertices();
     for t in mesh.triangles() {
         let [a, b, c] = t.map(|i| v[i as usize]);
-        let dirs = [
-            a - centroid,
-            nalgebra::center(&a, &b) - centroid,
-            (b - a).cross(&(c - a)),
-        ];
+        let dirs = [a - centroid, nalgebra::center(&a, &b) - centroid, (b - a).cross(&(c - a))];
         for d in dirs {
             let Some(d) = d.try_normalize(1e-12) else { continue };
             if candidates.len() < 400 && !candidates.iter().any(|c| c.cross(&d).norm() < 0.01) {
@@ -332,17 +319,11 @@ fn detect_isotropic(mesh: &TriMesh, probe: &Probe, centroid: &Point3<f64>, max_o
         // its axes say it all.
         continuous.truncate(3);
         return Symmetries {
-            continuous: continuous
-                .iter()
-                .map(|a| ContinuousSymmetry { axis: *a, point: *centroid })
-                .collect(),
+            continuous: continuous.iter().map(|a| ContinuousSymmetry { axis: *a, point: *centroid }).collect(),
             discrete: Vec::new(),
         };
     }
-    Symmetries {
-        continuous: Vec::new(),
-        discrete: close_group(&generators, probe),
-    }
+    Symmetries { continuous: Vec::new(), discrete: close_group(&generators, probe) }
 }
 
 /// Per-axis evidence behind [`detect_symmetries`], for `zerobp cad info
@@ -369,10 +350,8 @@ pub fn explain_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> (f64, Vec<
     let evidence = (0..3)
         .map(|k| {
             let axis = axes[k];
-            let continuous_deviation_m = CONTINUOUS_TEST_ANGLES
-                .iter()
-                .map(|&a| full(&rotation_about(&axis, &centroid, a)))
-                .fold(0.0, f64::max);
+            let continuous_deviation_m =
+                CONTINUOUS_TEST_ANGLES.iter().map(|&a| full(&rotation_about(&axis, &centroid, a))).fold(0.0, f64::max);
             // Low orders only: rotations by 2π/n for large n are close to
             // the identity and look good on any part.
             let mut orders: Vec<(u32, f64)> = (2..=params.max_order.min(12))
@@ -380,12 +359,7 @@ pub fn explain_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> (f64, Vec<
                 .collect();
             orders.sort_by(|a, b| a.1.total_cmp(&b.1));
             orders.truncate(3);
-            AxisEvidence {
-                axis,
-                moment_m2: moments[k],
-                continuous_deviation_m,
-                best_orders: orders,
-            }
+            AxisEvidence { axis, moment_m2: moments[k], continuous_deviation_m, best_orders: orders }
         })
         .collect();
     (probe.tolerance, evidence)
@@ -522,12 +496,7 @@ mod tests {
     }
 
     fn quick() -> SymmetryParams {
-        SymmetryParams {
-            probe_points: 800,
-            reference_points: 12_000,
-            max_order: 24,
-            ..SymmetryParams::default()
-        }
+        SymmetryParams { probe_points: 800, reference_points: 12_000, max_order: 24, ..SymmetryParams::default() }
     }
 
     #[test]

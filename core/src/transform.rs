@@ -17,15 +17,9 @@ pub const MM_PER_M: f64 = 1000.0;
 /// Builds a rigid transform from a rotation matrix that may carry small
 /// numerical drift (e.g. parsed from text with 6 digits). The matrix is
 /// projected onto SO(3) by SVD; a reflection (det < 0) is rejected.
-pub fn rigid_from_rotation_translation(
-    rotation: &Matrix3<f64>,
-    translation: &Vector3<f64>,
-) -> Option<Rigid3> {
+pub fn rigid_from_rotation_translation(rotation: &Matrix3<f64>, translation: &Vector3<f64>) -> Option<Rigid3> {
     let r = project_to_so3(rotation)?;
-    Some(Isometry3::from_parts(
-        Translation3::from(*translation),
-        UnitQuaternion::from_rotation_matrix(&r),
-    ))
+    Some(Isometry3::from_parts(Translation3::from(*translation), UnitQuaternion::from_rotation_matrix(&r)))
 }
 
 /// Nearest rotation matrix (Frobenius) to `m`, or `None` for non-finite
@@ -79,10 +73,7 @@ pub fn translation_error(a: &Rigid3, b: &Rigid3) -> f64 {
 /// by the linearised solvers: rotation by `Rodrigues(ω)` and translation `v`
 /// (the first-order parametrisation `p' = R p + v`).
 pub fn rigid_from_twist(omega: &Vector3<f64>, v: &Vector3<f64>) -> Rigid3 {
-    Isometry3::from_parts(
-        Translation3::from(*v),
-        UnitQuaternion::from_scaled_axis(*omega),
-    )
+    Isometry3::from_parts(Translation3::from(*v), UnitQuaternion::from_scaled_axis(*omega))
 }
 
 #[cfg(test)]
@@ -91,16 +82,12 @@ mod tests {
     use proptest::prelude::*;
 
     fn arb_rigid() -> impl Strategy<Value = Rigid3> {
-        (
-            prop::array::uniform3(-3.0f64..3.0),
-            prop::array::uniform3(-2.0f64..2.0),
-        )
-            .prop_map(|(w, t)| {
-                Isometry3::from_parts(
-                    Translation3::new(t[0], t[1], t[2]),
-                    UnitQuaternion::from_scaled_axis(Vector3::from(w)),
-                )
-            })
+        (prop::array::uniform3(-3.0f64..3.0), prop::array::uniform3(-2.0f64..2.0)).prop_map(|(w, t)| {
+            Isometry3::from_parts(
+                Translation3::new(t[0], t[1], t[2]),
+                UnitQuaternion::from_scaled_axis(Vector3::from(w)),
+            )
+        })
     }
 
     proptest! {
@@ -142,8 +129,8 @@ mod tests {
 
     #[test]
     fn bop_units_are_millimetres() {
-        let p = from_bop(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], &[10.0, 0.0, 500.0])
-            .expect("identity is proper");
+        let p =
+            from_bop(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], &[10.0, 0.0, 500.0]).expect("identity is proper");
         assert!((p.translation.vector - Vector3::new(0.01, 0.0, 0.5)).norm() < 1e-15);
     }
 }

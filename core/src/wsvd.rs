@@ -17,11 +17,7 @@ use crate::transform::Rigid3;
 pub enum WsvdError {
     /// The two point lists (or the weights) have different lengths.
     #[error("source has {source_len} points, target {target_len}, weights {weights_len}")]
-    LengthMismatch {
-        source_len: usize,
-        target_len: usize,
-        weights_len: usize,
-    },
+    LengthMismatch { source_len: usize, target_len: usize, weights_len: usize },
     /// Fewer pairs with positive weight than a rigid transform needs.
     #[error("{found} pairs with positive weight, at least {required} required")]
     TooFewCorrespondences { found: usize, required: usize },
@@ -46,19 +42,11 @@ const COLLINEAR_RATIO: f64 = 1e-6;
 ///
 /// - `source`, `target`: N points each, any frame, metres.
 /// - `weights`: N non-negative weights (`None` = all ones).
-pub fn wsvd(
-    source: &[Point3<f64>],
-    target: &[Point3<f64>],
-    weights: Option<&[f64]>,
-) -> Result<Rigid3, WsvdError> {
+pub fn wsvd(source: &[Point3<f64>], target: &[Point3<f64>], weights: Option<&[f64]>) -> Result<Rigid3, WsvdError> {
     let n = source.len();
     let weights_len = weights.map_or(n, <[f64]>::len);
     if target.len() != n || weights_len != n {
-        return Err(WsvdError::LengthMismatch {
-            source_len: n,
-            target_len: target.len(),
-            weights_len,
-        });
+        return Err(WsvdError::LengthMismatch { source_len: n, target_len: target.len(), weights_len });
     }
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
 
@@ -82,10 +70,7 @@ pub fn wsvd(
         centroid_t += wi * target[i].coords;
     }
     if positive < 3 {
-        return Err(WsvdError::TooFewCorrespondences {
-            found: positive,
-            required: 3,
-        });
+        return Err(WsvdError::TooFewCorrespondences { found: positive, required: 3 });
     }
     if total <= 0.0 {
         return Err(WsvdError::InvalidWeights);
@@ -144,9 +129,7 @@ mod tests {
 
     fn random_cloud(seed: u64, n: usize) -> Vec<Point3<f64>> {
         let mut rng = SplitMix64::new(seed);
-        (0..n)
-            .map(|_| Point3::new(rng.next_f64() - 0.5, rng.next_f64() - 0.5, rng.next_f64() - 0.5) * 0.1)
-            .collect()
+        (0..n).map(|_| Point3::new(rng.next_f64() - 0.5, rng.next_f64() - 0.5, rng.next_f64() - 0.5) * 0.1).collect()
     }
 
     proptest! {
@@ -196,10 +179,7 @@ mod tests {
     fn degenerate_inputs_are_errors() {
         let p = |x: f64, y: f64, z: f64| Point3::new(x, y, z);
         let two = [p(0., 0., 0.), p(1., 0., 0.)];
-        assert!(matches!(
-            wsvd(&two, &two, None),
-            Err(WsvdError::TooFewCorrespondences { found: 2, required: 3 })
-        ));
+        assert!(matches!(wsvd(&two, &two, None), Err(WsvdError::TooFewCorrespondences { found: 2, required: 3 })));
         let line = [p(0., 0., 0.), p(1., 0., 0.), p(2., 0., 0.), p(3., 0., 0.)];
         assert!(matches!(wsvd(&line, &line, None), Err(WsvdError::Collinear { .. })));
         let tri = [p(0., 0., 0.), p(1., 0., 0.), p(0., 1., 0.)];
@@ -207,10 +187,7 @@ mod tests {
             wsvd(&tri, &tri, Some(&[0.0, 0.0, 0.0])),
             Err(WsvdError::TooFewCorrespondences { found: 0, .. })
         ));
-        assert!(matches!(
-            wsvd(&tri, &tri, Some(&[1.0, -1.0, 1.0])),
-            Err(WsvdError::InvalidWeights)
-        ));
+        assert!(matches!(wsvd(&tri, &tri, Some(&[1.0, -1.0, 1.0])), Err(WsvdError::InvalidWeights)));
         let nan = [p(0., 0., 0.), p(f64::NAN, 0., 0.), p(0., 1., 0.)];
         assert!(matches!(wsvd(&nan, &tri, None), Err(WsvdError::NonFinitePoint { index: 1 })));
         assert!(matches!(wsvd(&tri, &two, None), Err(WsvdError::LengthMismatch { .. })));

@@ -15,10 +15,10 @@ use nalgebra::{DMatrix, Isometry3, Point3, Vector3};
 use zerobp_cad::load::Units;
 use zerobp_cad::store::{ModelStore, PrepareParams};
 use zerobp_core::cloud::{normals_pca, voxel_subsample};
-use zerobp_core::icp::{icp_point_to_plane, IcpParams, PlaneTarget};
+use zerobp_core::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
 use zerobp_core::mesh::TriMesh;
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::spatial::{knn_brute_force, KdTree3};
+use zerobp_core::spatial::{KdTree3, knn_brute_force};
 use zerobp_core::wsvd::wsvd;
 
 #[derive(Debug, Args)]
@@ -90,7 +90,8 @@ fn kabsch_dense(src: &[Point3<f64>], dst: &[Point3<f64>]) -> nalgebra::Matrix3<f
     }
     let h = &b * a.transpose();
     let svd = h.svd(true, true);
-    let (u, vt) = (svd.u.unwrap_or_else(|| DMatrix::identity(3, 3)), svd.v_t.unwrap_or_else(|| DMatrix::identity(3, 3)));
+    let (u, vt) =
+        (svd.u.unwrap_or_else(|| DMatrix::identity(3, 3)), svd.v_t.unwrap_or_else(|| DMatrix::identity(3, 3)));
     let r = u * vt;
     nalgebra::Matrix3::from_iterator(r.iter().copied())
 }
@@ -125,7 +126,8 @@ fn shared_parts(dir: &Path) -> Result<Vec<PathBuf>> {
         let rd = std::fs::read_dir(&d).with_context(|| {
             format!("cannot read the shared parts in {} (pass --parts DIR with itodd/ and sileane/)", d.display())
         })?;
-        let mut v: Vec<PathBuf> = rd.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "stl")).collect();
+        let mut v: Vec<PathBuf> =
+            rd.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "stl")).collect();
         v.sort();
         parts.extend(v);
     }
@@ -138,10 +140,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut rng = SplitMix64::new(11);
 
     // The reference part for the cloud rows: the first shared part, or a box.
-    let parts_dir = args
-        .parts
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts"));
+    let parts_dir =
+        args.parts.clone().unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts"));
     let parts = shared_parts(&parts_dir)?;
     let reference_mesh = match parts.first() {
         Some(p) => zerobp_cad::load::load_mesh(p, Units::Millimetres)?.mesh,
@@ -151,7 +151,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 
     // WSVD on 256 weighted pairs.
     let truth = Isometry3::new(Vector3::new(0.01, 0.02, 0.5), Vector3::new(0.3, -0.2, 0.1));
-    let src: Vec<Point3<f64>> = (0..256).map(|_| Point3::new(rng.next_f64(), rng.next_f64(), rng.next_f64()) * 0.1).collect();
+    let src: Vec<Point3<f64>> =
+        (0..256).map(|_| Point3::new(rng.next_f64(), rng.next_f64(), rng.next_f64()) * 0.1).collect();
     let dst: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
     let w: Vec<f64> = (0..256).map(|_| rng.next_f64()).collect();
     let (a, b) = interleaved(
@@ -163,7 +164,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             black_box(kabsch_dense(black_box(&src), black_box(&dst)));
         },
     );
-    rows.push(Row { name: "WSVD, 256 weighted pairs".into(), ours: a, baseline_name: "dense-matrix Kabsch", baseline: b });
+    rows.push(Row {
+        name: "WSVD, 256 weighted pairs".into(),
+        ours: a,
+        baseline_name: "dense-matrix Kabsch",
+        baseline: b,
+    });
 
     // kNN, k = 16, on 20 k points: 1000 queries vs brute force on 1000.
     let cloud = reference_mesh.sample_surface(20_000, 1).points;
@@ -186,17 +192,31 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         },
     );
     let per_query = (a / queries.len() as f64, b / brute_queries.len() as f64);
-    rows.push(Row { name: "kNN k=16 on 20 k points, per query".into(), ours: per_query.0, baseline_name: "brute force", baseline: per_query.1 });
-    let (a, b) = interleaved(reps, || {
-        for q in &queries {
-            black_box(tree.within(q, 0.05 * diameter));
-        }
-    }, || {
-        for q in &queries {
-            black_box(tree.knn(q, 16));
-        }
+    rows.push(Row {
+        name: "kNN k=16 on 20 k points, per query".into(),
+        ours: per_query.0,
+        baseline_name: "brute force",
+        baseline: per_query.1,
     });
-    rows.push(Row { name: "radius 5 % d on 20 k points, per query".into(), ours: a / 1000.0, baseline_name: "kNN k=16 (same tree)", baseline: b / 1000.0 });
+    let (a, b) = interleaved(
+        reps,
+        || {
+            for q in &queries {
+                black_box(tree.within(q, 0.05 * diameter));
+            }
+        },
+        || {
+            for q in &queries {
+                black_box(tree.knn(q, 16));
+            }
+        },
+    );
+    rows.push(Row {
+        name: "radius 5 % d on 20 k points, per query".into(),
+        ours: a / 1000.0,
+        baseline_name: "kNN k=16 (same tree)",
+        baseline: b / 1000.0,
+    });
     rows.push(Row { name: "k-d tree build, 20 k points".into(), ours: build, baseline_name: "-", baseline: f64::NAN });
 
     // Voxel subsampling of 100 k points at 2.5 % of the diameter.
@@ -210,7 +230,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             black_box(voxel_by_sort(black_box(&dense), 0.025 * diameter));
         },
     );
-    rows.push(Row { name: "voxel subsample, 100 k points".into(), ours: a, baseline_name: "sort-based grid", baseline: b });
+    rows.push(Row {
+        name: "voxel subsample, 100 k points".into(),
+        ours: a,
+        baseline_name: "sort-based grid",
+        baseline: b,
+    });
 
     // PCA normals on 20 k points, k = 16, vs the kNN queries alone.
     let (a, b) = interleaved(
@@ -224,7 +249,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
         },
     );
-    rows.push(Row { name: "PCA normals k=16, 20 k points".into(), ours: a, baseline_name: "the 20 k kNN queries alone", baseline: b });
+    rows.push(Row {
+        name: "PCA normals k=16, 20 k points".into(),
+        ours: a,
+        baseline_name: "the 20 k kNN queries alone",
+        baseline: b,
+    });
 
     // ICP on 5 k points from a 5°, 5 mm offset.
     let target = reference_mesh.sample_surface(20_000, 4);
@@ -243,7 +273,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         },
     );
     let iters = report.as_ref().map_or(0, |r| r.iterations);
-    rows.push(Row { name: format!("ICP point-to-plane, 5 k points ({iters} iterations)"), ours: a, baseline_name: "one nearest-neighbour pass", baseline: b });
+    rows.push(Row {
+        name: format!("ICP point-to-plane, 5 k points ({iters} iterations)"),
+        ours: a,
+        baseline_name: "one nearest-neighbour pass",
+        baseline: b,
+    });
 
     // Prepare (cold) and warm load of each shared part.
     let store_dir = tempdir_in_target()?;
@@ -253,7 +288,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut store_rows = Vec::new();
     for (i, part) in selected.iter().enumerate() {
         eprintln!("[{}/{}] preparing {}", i + 1, selected.len(), part.display());
-        let name = format!("{}-{}", part.parent().and_then(|p| p.file_name()).and_then(|s| s.to_str()).unwrap_or("part"), zerobp_cad::store::default_name(part));
+        let name = format!(
+            "{}-{}",
+            part.parent().and_then(|p| p.file_name()).and_then(|s| s.to_str()).unwrap_or("part"),
+            zerobp_cad::store::default_name(part)
+        );
         let t = Instant::now();
         let prepared = store.prepare(part, Some(&name), Units::Millimetres, &params)?;
         let cold = t.elapsed().as_secs_f64();

@@ -3,11 +3,11 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use zerobp_cad::load::Units;
-use zerobp_cad::store::{ModelStore, PrepareParams, Prepared, Staleness, EXTENSION};
+use zerobp_cad::store::{EXTENSION, ModelStore, PrepareParams, Prepared, Staleness};
 
 #[derive(Debug, Subcommand)]
 pub enum CadCommand {
@@ -103,10 +103,7 @@ fn prepare(a: PrepareArgs) -> Result<()> {
     if a.samples < 100 {
         bail!("--samples must be at least 100, got {}", a.samples);
     }
-    let mut params = PrepareParams {
-        surface_samples: a.samples,
-        ..PrepareParams::default()
-    };
+    let mut params = PrepareParams { surface_samples: a.samples, ..PrepareParams::default() };
     params.symmetry.tolerance_frac = a.symmetry_tolerance;
     let mut failed = 0;
     let mut summaries = Vec::new();
@@ -147,7 +144,9 @@ fn info(a: InfoArgs) -> Result<()> {
     } else if path.is_file() {
         // Show the artifact already made from this very file, whatever its
         // parameters; prepare it with the defaults otherwise.
-        let sha = zerobp_cad::load::sha256_hex(&std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?);
+        let sha = zerobp_cad::load::sha256_hex(
+            &std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?,
+        );
         let name = zerobp_cad::store::default_name(path);
         match store.load(&name, None) {
             Ok(p) if p.model.header.source_sha256 == sha && p.model.header.units == a.units => p,
@@ -164,8 +163,13 @@ fn info(a: InfoArgs) -> Result<()> {
     }
     if a.explain {
         let mesh = prepared.model.body.mesh()?;
-        let (tolerance, axes) = zerobp_core::symmetry::explain_symmetries(&mesh, &prepared.model.header.params.symmetry);
-        println!("symmetry evidence ({:.0}th-percentile deviation of rotated surface samples; tolerance {:.3} mm)", prepared.model.header.params.symmetry.quantile * 100.0, tolerance * 1e3);
+        let (tolerance, axes) =
+            zerobp_core::symmetry::explain_symmetries(&mesh, &prepared.model.header.params.symmetry);
+        println!(
+            "symmetry evidence ({:.0}th-percentile deviation of rotated surface samples; tolerance {:.3} mm)",
+            prepared.model.header.params.symmetry.quantile * 100.0,
+            tolerance * 1e3
+        );
         for e in axes {
             let orders: Vec<String> = e.best_orders.iter().map(|(n, d)| format!("{n}-fold {:.3}", d * 1e3)).collect();
             println!(

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Idempotent set-up of everything zerobp's build, demo and tests need on a
+# fresh Debian machine. Safe to run any number of times.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/lib.sh
+require_cmd cargo "install the Rust toolchain (rustup) first"
+require_shared
+# A C compiler for crates with build scripts.
+command -v cc >/dev/null 2>&1 || ensure_apt gcc libc6-dev
