@@ -99,15 +99,17 @@ pub struct IcpParams {
 }
 
 impl IcpParams {
-    /// Defaults scaled to a part of the given diameter: outliers beyond 10 %
-    /// of the diameter, Tukey scale 2 %.
+    /// Defaults scaled to a part of the given diameter: pairs beyond 10 % of
+    /// the diameter are outliers, Tukey scale 5 % (at 2 % a start 5° off
+    /// took twice the iterations, since most first residuals got no weight).
     pub fn for_diameter(diameter_m: f64) -> Self {
         Self {
             max_iterations: 40,
             max_correspondence_m: 0.1 * diameter_m,
-            kernel: RobustKernel::Tukey { scale_m: 0.02 * diameter_m },
-            min_step_rotation_rad: 1e-5,
-            min_step_translation_m: 1e-7,
+            kernel: RobustKernel::Tukey { scale_m: 0.05 * diameter_m },
+            // Sampled surfaces leave micro-steps of this size forever.
+            min_step_rotation_rad: 1e-4,
+            min_step_translation_m: 1e-5,
             min_correspondences: 6,
         }
     }
@@ -434,12 +436,11 @@ mod tests {
         assert!(report.inlier_fraction > 0.99);
         // Residuals near edges (nearest target sample on the neighbouring
         // face) keep the RMS at a fraction of a millimetre; the pose itself is
-        // exact to a few micrometres.
+        // within hundredths of a millimetre and degree (the convergence step).
         assert!(report.inlier_rmse_m < 5e-4, "{report:?}");
         assert!(crate::transform::translation_error(&report.target_from_source, &Rigid3::identity()) < 5e-5);
-        assert!(
-            crate::transform::rotation_error(&report.target_from_source, &Rigid3::identity()) < 0.01f64.to_radians()
-        );
+        let rot = crate::transform::rotation_error(&report.target_from_source, &Rigid3::identity());
+        assert!(rot < 0.05f64.to_radians(), "{}°", rot.to_degrees());
     }
 
     #[test]

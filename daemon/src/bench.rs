@@ -272,9 +272,18 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
         },
     );
-    let iters = report.as_ref().map_or(0, |r| r.iterations);
+    let (iters, stop, err_deg, err_mm) = report.as_ref().map_or((0, "failed".to_owned(), f64::NAN, f64::NAN), |r| {
+        (
+            r.iterations,
+            format!("{:?}", r.stop),
+            r.target_from_source.rotation.angle().to_degrees(),
+            r.target_from_source.translation.vector.norm() * 1e3,
+        )
+    });
     rows.push(Row {
-        name: format!("ICP point-to-plane, 5 k points ({iters} iterations)"),
+        name: format!(
+            "ICP point-to-plane, 5 k points, 5°/5 mm start ({iters} it., {stop}, error {err_deg:.3}° {err_mm:.3} mm)"
+        ),
         ours: a,
         baseline_name: "one nearest-neighbour pass",
         baseline: b,
@@ -310,7 +319,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     println!("| operation | zerobp | baseline | baseline time | baseline / zerobp |");
     println!("|---|---:|---|---:|---:|");
     for r in &rows {
-        let ratio = if r.baseline.is_nan() { "-".into() } else { format!("{:.1}×", r.baseline / r.ours) };
+        let ratio = if r.baseline.is_nan() { "-".into() } else { format!("{:.2}×", r.baseline / r.ours) };
         let bt = if r.baseline.is_nan() { "-".into() } else { fmt_time(r.baseline) };
         println!("| {} | {} | {} | {} | {} |", r.name, fmt_time(r.ours), r.baseline_name, bt, ratio);
     }
