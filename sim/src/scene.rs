@@ -1,0 +1,250 @@
+//! One synthetic bin image: pile → camera → render → sensor → ground truth.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use zerobp_calibration::Intrinsics;
+use zerobp_core::mesh::TriMesh;
+use zerobp_core::rng::SplitMix64;
+use zerobp_core::transform::Rigid3;
+
+use crate::noise::{apply_sensor, intensity_image, SensorDepth, SensorNoise};
+use crate::physics::{drop_pile, BinSpec, PartCollider, PhysicsError, PileParams};
+use crate::procedural::ProceduralPart;
+use crate::render::{camera_above, render, Camera, RenderMesh};
+
+/// Why a scene could not be made.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SimError {
+    #[error(transparent)]
+    Physics(#[from] PhysicsError),
+    #[error("the part mesh cannot be indexed for rendering")]
+    Render,
+    #[error("count range {min}..={max} is empty or zero")]
+    BadCount { min: usize, max: usize },
+}
+
+/// A part ready for simulation: mesh, render BVH and collision shape.
+#[derive(Debug)]
+pub struct SimPart {
+    pub mesh: TriMesh,
+    pub diameter_m: f64,
+    render: RenderMesh,
+    collider: PartCollider,
+}
+
+impl SimPart {
+    /// From a procedural part (its own convex pieces collide).
+    pub fn from_procedural(part: &ProceduralPart) -> Result<Self, SimError> {
+        Self::new(part.mesh.clone(), PartCollider::from_pieces(&part.convex_pieces)?)
+    }
+
+    /// From a CAD mesh (V-HACD convex decomposition at `resolution`).
+    pub fn from_cad(mesh: &TriMesh, resolution: u32) -> Result<Self, SimError> {
+        Self::new(mesh.clone(), PartCollider::from_mesh(mesh, resolution)?)
+    }
+
+    fn new(mesh: TriMesh, collider: PartCollider) -> Result<Self, SimError> {
+        let render = RenderMesh::new(&mesh).ok_or(SimError::Render)?;
+        Ok(Self { diameter_m: mesh.diameter(), mesh, render, collider })
+    }
+
+    pub fn collider_pieces(&self) -> usize {
+        self.collider.pieces()
+    }
+}
+
+/// Settings of scene synthesis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SceneConfig {
+    pub intrinsics: Intrinsics,
+    /// `None`: sized for the part and the largest count.
+    pub bin: Option<BinSpec>,
+    pub count_min: usize,
+    pub count_max: usize,
+    pub noise: SensorNoise,
+    /// Random tilt of the camera, degrees (uniform in ±).
+    pub camera_jitter_deg: f64,
+    /// Random shift of the camera, metres (uniform in ±, each axis).
+    pub camera_jitter_m: f64,
+    pub intensity: bool,
+    pub threads: usize,
+    pub pile: PileParams,
+}
+
+impl Default for SceneConfig {
+    /// ROBI's Ensenso N35 resolution and focal length (1280×1024,
+    /// f = 1083 px) with the principal point at the image centre.
+    fn default() -> Self {
+        Self {
+            intrinsics: Intrinsics { width: 1280, height: 1024, fx: 1083.097, fy: 1083.097, cx: 640.0, cy: 512.0 },
+            bin: None,
+            count_min: 5,
+            count_max: 20,
+            noise: SensorNoise::default(),
+            camera_jitter_deg: 2.0,
+            camera_jitter_m: 0.005,
+            intensity: true,
+            threads: 2,
+            pile: PileParams::default(),
+        }
+    }
+}
+
+/// Ground truth of one instance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InstanceTruth {
+    pub camera_from_model: Rigid3,
+    /// Visible pixels, width×height, 0 or 255.
+    pub mask_visib: Vec<u8>,
+    pub px_count_all: u64,
+    pub px_count_visib: u64,
+    pub px_count_valid: u64,
+    pub bbox_obj: [i32; 4],
+    pub bbox_visib: [i32; 4],
+    pub visib_fract: f64,
+}
+
+/// One synthetic image with its ground truth.
+#[derive(Debug, Clone)]
+pub struct SceneOutput {
+    pub intrinsics: Intrinsics,
+    pub camera_from_bin: Rigid3,
+    pub bin: BinSpec,
+    pub depth: SensorDepth,
+    pub gray: Option<Vec<u8>>,
+    pub instances: Vec<InstanceTruth>,
+    /// Physics steps until rest, and whether everything came to rest.
+    pub physics_steps: usize,
+    pub settled: bool,
+}
+
+fn bbox_of(mask: &[u8], w: u32) -> [i32; 4] {
+    let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+    for (i, &m) in mask.iter().enumerate() {
+        if m > 0 {
+            let (u, v) = (i as u32 % w, i as u32 / w);
+            u0 = u0.min(u);
+            v0 = v0.min(v);
+            u1 = u1.max(u);
+            v1 = v1.max(v);
+        }
+    }
+    if u0 == u32::MAX { [-1, -1, 0, 0] } else { [u0 as i32, v0 as i32, (u1 - u0 + 1) as i32, (v1 - v0 + 1) as i32] }
+}
+
+/// Synthesises image `seed` of `part`.
+pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<SceneOutput, SimError> {
+    if cfg.count_min == 0 || cfg.count_min > cfg.count_max {
+        return Err(SimError::BadCount { min: cfg.count_min, max: cfg.count_max });
+    }
+    let mut rng = SplitMix64::new(seed ^ 0x5ce7e);
+    let count = cfg.count_min + rng.below(cfg.count_max - cfg.count_min + 1);
+    let bin = cfg.bin.unwrap_or_else(|| BinSpec::for_parts(part.diameter_m, cfg.count_max));
+    let pile = drop_pile(&part.collider, part.diameter_m, &bin, &PileParams { count, seed, ..cfg.pile })?;
+
+    let nominal = camera_above(&bin, cfg.intrinsics);
+    let mut jitter = || 2.0 * rng.next_f64() - 1.0;
+    let tilt = UnitQuaternion::from_euler_angles(
+        jitter() * cfg.camera_jitter_deg.to_radians(),
+        jitter() * cfg.camera_jitter_deg.to_radians(),
+        jitter() * cfg.camera_jitter_deg.to_radians(),
+    );
+    let shift = Vector3::new(jitter(), jitter(), jitter()) * cfg.camera_jitter_m;
+    let camera_from_bin = Rigid3::from_parts(shift.into(), tilt) * nominal;
+    let camera = Camera { intrinsics: cfg.intrinsics, camera_from_bin };
+
+    let frame = render(&part.render, &pile.bin_from_model, &bin, &camera, cfg.threads);
+    let depth = apply_sensor(&frame, &cfg.noise, seed ^ 0xde97);
+    let gray = cfg.intensity.then(|| intensity_image(&frame, seed));
+    let w = frame.width;
+    let instances = pile
+        .bin_from_model
+        .iter()
+        .enumerate()
+        .map(|(i, b_from_m)| {
+            let mask: Vec<u8> = frame.owner.iter().map(|&o| if o == i as u32 { 255 } else { 0 }).collect();
+            let px_visib = mask.iter().filter(|&&m| m > 0).count() as u64;
+            let px_valid = mask.iter().zip(&depth.depth).filter(|&(&m, &d)| m > 0 && d > 0).count() as u64;
+            let px_all = frame.px_count_all[i];
+            InstanceTruth {
+                camera_from_model: camera_from_bin * b_from_m,
+                bbox_visib: bbox_of(&mask, w),
+                mask_visib: mask,
+                px_count_all: px_all,
+                px_count_visib: px_visib,
+                px_count_valid: px_valid,
+                bbox_obj: frame.bbox_all[i],
+                visib_fract: if px_all == 0 { 0.0 } else { px_visib as f64 / px_all as f64 },
+            }
+        })
+        .collect();
+    Ok(SceneOutput {
+        intrinsics: cfg.intrinsics,
+        camera_from_bin,
+        bin,
+        depth,
+        gray,
+        instances,
+        physics_steps: pile.steps,
+        settled: pile.settled,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::procedural::{generate_family, Family};
+
+    fn small() -> SceneConfig {
+        SceneConfig {
+            intrinsics: Intrinsics { width: 320, height: 256, fx: 270.0, fy: 270.0, cx: 160.0, cy: 128.0 },
+            count_min: 6,
+            count_max: 10,
+            ..SceneConfig::default()
+        }
+    }
+
+    #[test]
+    fn ground_truth_is_consistent_with_the_depth() {
+        let part = SimPart::from_procedural(&generate_family(Family::Bushing, 4)).expect("part");
+        let out = synth_scene(&part, &small(), 11).expect("scene");
+        assert!((6..=10).contains(&out.instances.len()));
+        let k = out.intrinsics;
+        let mut checked = 0;
+        for inst in &out.instances {
+            assert!(inst.px_count_visib <= inst.px_count_all);
+            assert!(inst.px_count_valid <= inst.px_count_visib);
+            assert!((0.0..=1.0).contains(&inst.visib_fract));
+            // Each valid visible pixel back-projects to the model surface.
+            let model_from_camera = inst.camera_from_model.inverse();
+            let samples = part.mesh.sample_surface(20_000, 1).points;
+            let tree = zerobp_core::spatial::KdTree3::new(&samples);
+            for (i, _) in inst.mask_visib.iter().enumerate().filter(|(_, m)| **m > 0).step_by(7).take(40) {
+                let d = out.depth.depth[i];
+                if d == 0 {
+                    continue;
+                }
+                let z = d as f64 * out.depth.depth_scale_mm / 1000.0;
+                let p = k.back_project((i as u32 % k.width) as f64, (i as u32 / k.width) as f64, z);
+                let nearest = tree.nearest(&(model_from_camera * p)).expect("samples").distance;
+                // Noise (< 1 mm), flying pixels at edges and sample spacing.
+                if nearest < 0.003 {
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 50, "only {checked} pixels landed on their model");
+    }
+
+    #[test]
+    fn a_seed_gives_the_same_scene() {
+        let part = SimPart::from_procedural(&generate_family(Family::Nut, 2)).expect("part");
+        let a = synth_scene(&part, &small(), 5).expect("scene");
+        let b = synth_scene(&part, &small(), 5).expect("scene");
+        assert_eq!(a.depth, b.depth);
+        assert_eq!(a.instances, b.instances);
+        let c = synth_scene(&part, &small(), 6).expect("scene");
+        assert_ne!(a.depth, c.depth);
+    }
+}
