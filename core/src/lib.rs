@@ -23,13 +23,17 @@
 //! | [`icp`] | point-to-plane ICP with robust kernels |
 //! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
 //! | [`symmetry`] | discrete and continuous rotational symmetries |
+//! | [`plane`] | plane fit and seeded RANSAC |
 //! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
+//! | [`metrics`] | ADD / ADD-S, BOP greedy matching, recall and pick precision |
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
 
 pub mod cloud;
 pub mod icp;
 pub mod mesh;
+pub mod metrics;
+pub mod plane;
 pub mod pyramid;
 pub mod rng;
 pub mod spatial;

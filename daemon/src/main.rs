@@ -9,6 +9,8 @@
 
 mod bench;
 mod cad;
+mod eval;
+mod synth;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -35,6 +37,14 @@ enum Command {
     /// Run the micro-benchmarks of the geometry core and the model store and
     /// print a table with ratios against baselines measured in this process.
     Bench(bench::BenchArgs),
+    /// Score a BOP result CSV against a BOP dataset's (or ROBI's) ground
+    /// truth: recall per part (top layer and all instances), pick precision,
+    /// time per image.
+    Eval(eval::EvalArgs),
+    /// Write a BOP-format dataset of synthetic bin-picking scenes: physics
+    /// piles of CAD or procedural parts, ray-cast depth with a
+    /// structured-light noise model, masks and ground truth.
+    Synth(synth::SynthArgs),
 }
 
 /// The model store directory: `--store`, else `$ZEROBP_STORE`, else the
@@ -72,6 +82,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Cad(c) => cad::run(c),
         Command::Bench(b) => bench::run(&b),
+        Command::Eval(e) => eval::run(&e),
+        Command::Synth(s) => synth::run(&s),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -13,7 +13,7 @@
 use serde::{Deserialize, Serialize};
 use zerobp_core::rng::SplitMix64;
 
-use crate::render::{RenderedFrame, ID_BIN, ID_NONE};
+use crate::render::{ID_BIN, ID_NONE, RenderedFrame};
 
 /// Parameters of the sensor model; lengths in millimetres, angles degrees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -209,7 +209,8 @@ mod tests {
     #[test]
     fn grazing_and_specular_dropout_rates() {
         let noise = SensorNoise::default();
-        let count_valid = |f: &RenderedFrame| apply_sensor(f, &noise, 3).depth.iter().filter(|&&v| v > 0).count() as f64 / 40_000.0;
+        let count_valid =
+            |f: &RenderedFrame| apply_sensor(f, &noise, 3).depth.iter().filter(|&&v| v > 0).count() as f64 / 40_000.0;
         // Halfway through the grazing ramp: about half lost.
         let mid = ((noise.grazing_start_deg + noise.grazing_end_deg) / 2.0).to_radians().cos() as f32;
         let kept = count_valid(&flat(0.8, 200, 200, 0, mid));
@@ -236,7 +237,14 @@ mod tests {
                 f.owner[v * 100 + u] = 0;
             }
         }
-        let noise = SensorNoise { flying_pixel_prob: 1.0, sigma0_mm: 0.0, sigma_k_mm_per_m2: 0.0, specular_dropout: 0.0, speckle_dropout: 0.0, ..SensorNoise::default() };
+        let noise = SensorNoise {
+            flying_pixel_prob: 1.0,
+            sigma0_mm: 0.0,
+            sigma_k_mm_per_m2: 0.0,
+            specular_dropout: 0.0,
+            speckle_dropout: 0.0,
+            ..SensorNoise::default()
+        };
         let d = apply_sensor(&f, &noise, 5);
         for v in 0..100 {
             for u in 0..100 {

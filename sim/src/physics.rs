@@ -29,10 +29,11 @@ pub struct BinSpec {
 }
 
 impl BinSpec {
-    /// A bin sized for `count` parts of diameter `d`: about √count part
-    /// diameters long, three quarters as wide, and 1.5 d deep.
+    /// A bin sized for `count` parts of diameter `d`: 0.8·√count part
+    /// diameters long, three quarters as wide, 1.5 d deep — tight enough
+    /// that 20 parts lie two to three deep, as in a real bin.
     pub fn for_parts(d: f64, count: usize) -> Self {
-        let x = (1.2 * d * (count as f64).sqrt()).clamp(0.15, 0.9).max(2.2 * d);
+        let x = (0.8 * d * (count as f64).sqrt()).clamp(0.15, 0.9).max(2.2 * d);
         Self { inner_m: [x, 0.75 * x, (1.5 * d).clamp(0.06, 0.4)], wall_m: 0.01, floor_m: 0.02 }
     }
 }
@@ -163,7 +164,12 @@ pub fn random_rotation(rng: &mut SplitMix64) -> UnitQuaternion<f64> {
 
 /// Drops `params.count` copies of a part of diameter `diameter_m` into
 /// `bin` and lets them settle.
-pub fn drop_pile(collider: &PartCollider, diameter_m: f64, bin: &BinSpec, params: &PileParams) -> Result<Pile, PhysicsError> {
+pub fn drop_pile(
+    collider: &PartCollider,
+    diameter_m: f64,
+    bin: &BinSpec,
+    params: &PileParams,
+) -> Result<Pile, PhysicsError> {
     let [ix, iy, iz] = bin.inner_m;
     if !(ix > 0.0 && iy > 0.0 && iz > 0.0 && bin.wall_m > 0.0 && bin.floor_m > 0.0) {
         return Err(PhysicsError::BadBin(*bin));
@@ -245,7 +251,7 @@ pub fn drop_pile(collider: &PartCollider, diameter_m: f64, bin: &BinSpec, params
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::procedural::{generate_family, Family};
+    use crate::procedural::{Family, generate_family};
 
     #[test]
     fn washers_settle_inside_the_bin() {
@@ -253,8 +259,8 @@ mod tests {
         let collider = PartCollider::from_pieces(&part.convex_pieces).expect("collider");
         let d = part.mesh.diameter();
         let bin = BinSpec::for_parts(d, 10);
-        let pile = drop_pile(&collider, d, &bin, &PileParams { count: 10, seed: 1, ..PileParams::default() })
-            .expect("pile");
+        let pile =
+            drop_pile(&collider, d, &bin, &PileParams { count: 10, seed: 1, ..PileParams::default() }).expect("pile");
         assert!(pile.settled, "{pile:?}");
         assert_eq!(pile.bin_from_model.len() + pile.escaped, 10);
         assert!(pile.escaped <= 1);

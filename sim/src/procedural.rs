@@ -221,9 +221,7 @@ fn perforated_plate(w: f64, h: f64, thick: f64, cols: usize, rows: usize, holes:
         let p3 = b.vertex(Point3::new(a.0, a.1, thick));
         b.quad(p0, p1, p2, p3);
     }
-    b.pieces.push(
-        corners.iter().flat_map(|&(x, y)| [Point3::new(x, y, 0.0), Point3::new(x, y, thick)]).collect(),
-    );
+    b.pieces.push(corners.iter().flat_map(|&(x, y)| [Point3::new(x, y, 0.0), Point3::new(x, y, thick)]).collect());
     b
 }
 
@@ -250,7 +248,8 @@ fn build(family: Family, rng: &mut SplitMix64) -> Builder {
     let mm = 0.001;
     match family {
         Family::Bracket => {
-            let (w, d, h) = (uniform(rng, 20.0, 80.0) * mm, uniform(rng, 20.0, 60.0) * mm, uniform(rng, 15.0, 60.0) * mm);
+            let (w, d, h) =
+                (uniform(rng, 20.0, 80.0) * mm, uniform(rng, 20.0, 60.0) * mm, uniform(rng, 15.0, 60.0) * mm);
             let t = uniform(rng, 2.0, 6.0) * mm;
             let mut b = Builder::default();
             b.append(plate(rng, w, d, t, 0.4), &Rigid3::identity());
@@ -259,8 +258,14 @@ fn build(family: Family, rng: &mut SplitMix64) -> Builder {
             b.append(plate(rng, w, h, t, 0.3), &up);
             match rng.below(3) {
                 0 => {}
-                1 => b.append(plate(rng, w, h, t, 0.3), &pose([0.0, d / 2.0, h / 2.0], [std::f64::consts::FRAC_PI_2, 0.0, 0.0])),
-                _ => b.append(plate(rng, w, d * 0.8, t, 0.3), &pose([0.0, -d / 2.0 - d * 0.4 + t, h - t], [0.0, 0.0, 0.0])),
+                1 => b.append(
+                    plate(rng, w, h, t, 0.3),
+                    &pose([0.0, d / 2.0, h / 2.0], [std::f64::consts::FRAC_PI_2, 0.0, 0.0]),
+                ),
+                _ => b.append(
+                    plate(rng, w, d * 0.8, t, 0.3),
+                    &pose([0.0, -d / 2.0 - d * 0.4 + t, h - t], [0.0, 0.0, 0.0]),
+                ),
             }
             b
         }
@@ -274,9 +279,7 @@ fn build(family: Family, rng: &mut SplitMix64) -> Builder {
             let r = uniform(rng, 15.0, 60.0) * mm;
             let depth = r * uniform(rng, 0.08, 0.18);
             let per = 6;
-            let outer: Vec<f64> = (0..teeth * per)
-                .map(|k| if (k % per) < per / 2 { r } else { r - depth })
-                .collect();
+            let outer: Vec<f64> = (0..teeth * per).map(|k| if (k % per) < per / 2 { r } else { r - depth }).collect();
             let bore = r * uniform(rng, 0.15, 0.4);
             let thick = uniform(rng, 5.0, 25.0) * mm;
             let mut b = extrude_polar(&outer, bore, 0.0, thick, 12);
@@ -324,7 +327,10 @@ fn build(family: Family, rng: &mut SplitMix64) -> Builder {
             let bore = r * uniform(rng, 0.25, 0.45);
             let t = uniform(rng, 4.0, 10.0) * mm;
             let mut b = extrude_polar(&circle(48, r), bore, 0.0, t, 12);
-            b.append(extrude_polar(&circle(48, bore * 1.6), bore, t, t + uniform(rng, 8.0, 25.0) * mm, 8), &Rigid3::identity());
+            b.append(
+                extrude_polar(&circle(48, bore * 1.6), bore, t, t + uniform(rng, 8.0, 25.0) * mm, 8),
+                &Rigid3::identity(),
+            );
             b
         }
         Family::Composite => {

@@ -115,12 +115,23 @@ fn rect_of(points_in_camera: impl Iterator<Item = Point3<f64>>, k: &Intrinsics) 
         v1 = v1.max(px.y);
     }
     let clamp = |x: f64, hi: u32| x.clamp(0.0, hi as f64) as u32;
-    let r = [clamp(u0.floor() - 1.0, k.width), clamp(v0.floor() - 1.0, k.height), clamp(u1.ceil() + 2.0, k.width), clamp(v1.ceil() + 2.0, k.height)];
+    let r = [
+        clamp(u0.floor() - 1.0, k.width),
+        clamp(v0.floor() - 1.0, k.height),
+        clamp(u1.ceil() + 2.0, k.width),
+        clamp(v1.ceil() + 2.0, k.height),
+    ];
     (r[0] < r[2] && r[1] < r[3]).then_some(r)
 }
 
 /// Renders the parts at `bin_from_model` in `bin` as seen by `camera`.
-pub fn render(mesh: &RenderMesh, bin_from_model: &[Rigid3], bin: &BinSpec, camera: &Camera, threads: usize) -> RenderedFrame {
+pub fn render(
+    mesh: &RenderMesh,
+    bin_from_model: &[Rigid3],
+    bin: &BinSpec,
+    camera: &Camera,
+    threads: usize,
+) -> RenderedFrame {
     let k = camera.intrinsics;
     let (w, h) = (k.width, k.height);
     let mut objects: Vec<Placed<'_>> = Vec::new();
@@ -159,7 +170,9 @@ pub fn render(mesh: &RenderMesh, bin_from_model: &[Rigid3], bin: &BinSpec, camer
         let rect = if half[0] > 5.0 { Some([0, 0, w, h]) } else { rect_of(corners.into_iter(), &k) };
         if let Some(rect) = rect {
             objects.push(Placed {
-                object: Object::Box { cuboid: Cuboid::new(Vector::new(half[0] as f32, half[1] as f32, half[2] as f32)) },
+                object: Object::Box {
+                    cuboid: Cuboid::new(Vector::new(half[0] as f32, half[1] as f32, half[2] as f32)),
+                },
                 model_from_camera: pose32(&camera_from_box.inverse()),
                 rect,
             });
@@ -192,11 +205,10 @@ pub fn render(mesh: &RenderMesh, bin_from_model: &[Rigid3], bin: &BinSpec, camer
                     let (va, vb) = (v0.max(v_start), v1.min(v_end));
                     for v in va..vb {
                         for u in u0..u1 {
-                            let d_cam = Vector::new(((u as f64 - k.cx) / k.fx) as f32, ((v as f64 - k.cy) / k.fy) as f32, 1.0);
-                            let ray = Ray::new(
-                                obj.model_from_camera.translation,
-                                obj.model_from_camera.rotation * d_cam,
-                            );
+                            let d_cam =
+                                Vector::new(((u as f64 - k.cx) / k.fx) as f32, ((v as f64 - k.cy) / k.fy) as f32, 1.0);
+                            let ray =
+                                Ray::new(obj.model_from_camera.translation, obj.model_from_camera.rotation * d_cam);
                             let hit = match &obj.object {
                                 Object::Part { mesh, .. } => mesh.bvh.cast_local_ray_and_get_normal(&ray, 50.0, true),
                                 Object::Box { cuboid } => cuboid.cast_local_ray_and_get_normal(&ray, 50.0, true),
@@ -240,7 +252,13 @@ pub fn render(mesh: &RenderMesh, bin_from_model: &[Rigid3], bin: &BinSpec, camer
     let bbox_all = bbox
         .iter()
         .zip(&px_count_all)
-        .map(|(b, &n)| if n == 0 { [-1, -1, 0, 0] } else { [b[0] as i32, b[1] as i32, (b[2] - b[0] + 1) as i32, (b[3] - b[1] + 1) as i32] })
+        .map(|(b, &n)| {
+            if n == 0 {
+                [-1, -1, 0, 0]
+            } else {
+                [b[0] as i32, b[1] as i32, (b[2] - b[0] + 1) as i32, (b[3] - b[1] + 1) as i32]
+            }
+        })
         .collect();
     RenderedFrame { width: w, height: h, depth_m, owner, cos_incidence, px_count_all, bbox_all }
 }
@@ -290,7 +308,11 @@ mod tests {
         assert_eq!(one.owner[(30 * 320 + 60) as usize], ID_BIN);
         // The silhouette is a square of 4 cm at that depth.
         let side_px = 0.04 * 300.0 / (camera_z - 0.04);
-        assert!((one.px_count_all[0] as f64 - side_px * side_px).abs() < 4.0 * side_px + 4.0, "{}", one.px_count_all[0]);
+        assert!(
+            (one.px_count_all[0] as f64 - side_px * side_px).abs() < 4.0 * side_px + 4.0,
+            "{}",
+            one.px_count_all[0]
+        );
         let visible = one.owner.iter().filter(|&&o| o == 0).count() as u64;
         assert_eq!(visible, one.px_count_all[0], "nothing occludes it");
         // Threads do not change a single pixel.

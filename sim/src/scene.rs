@@ -8,10 +8,10 @@ use zerobp_core::mesh::TriMesh;
 use zerobp_core::rng::SplitMix64;
 use zerobp_core::transform::Rigid3;
 
-use crate::noise::{apply_sensor, intensity_image, SensorDepth, SensorNoise};
-use crate::physics::{drop_pile, BinSpec, PartCollider, PhysicsError, PileParams};
+use crate::noise::{SensorDepth, SensorNoise, apply_sensor, intensity_image};
+use crate::physics::{BinSpec, PartCollider, PhysicsError, PileParams, drop_pile};
 use crate::procedural::ProceduralPart;
-use crate::render::{camera_above, render, Camera, RenderMesh};
+use crate::render::{Camera, RenderMesh, camera_above, render};
 
 /// Why a scene could not be made.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -194,7 +194,7 @@ pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<Scene
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::procedural::{generate_family, Family};
+    use crate::procedural::{Family, generate_family};
 
     fn small() -> SceneConfig {
         SceneConfig {

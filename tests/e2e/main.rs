@@ -1,5 +1,8 @@
 //! End-to-end tests of the `zerobp` binary: what an integrator types.
 
+mod eval;
+mod synth;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
