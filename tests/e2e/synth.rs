@@ -70,7 +70,7 @@ fn synth_is_deterministic_and_readable() {
     assert_eq!(frames.len(), 4);
     let info = zerobp_bop::dataset::models_info(&a).expect("models_info");
     assert_eq!(info.len(), 2);
-    for f in &frames {
+    for f in frames {
         assert!((4..=6).contains(&f.gt.len()));
         assert_eq!(f.gt.len(), f.gt_info.len());
         assert_eq!(f.gt.len(), f.mask_visib_paths.len());
