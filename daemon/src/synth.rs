@@ -15,6 +15,7 @@ use zerobp_calibration::Intrinsics;
 use zerobp_core::mesh::TriMesh;
 use zerobp_core::transform::to_bop;
 use zerobp_sim::noise::SensorNoise;
+use zerobp_sim::physics::BinSpec;
 use zerobp_sim::procedural::generate;
 use zerobp_sim::scene::{SceneConfig, SimPart, synth_scene};
 
@@ -64,6 +65,22 @@ pub struct SynthArgs {
     /// Focal length in pixels (fx = fy).
     #[arg(long, default_value_t = 1083.097)]
     focal: f64,
+    /// Principal point x in pixels [default: the image centre].
+    #[arg(long)]
+    cx: Option<f64>,
+    /// Principal point y in pixels [default: the image centre].
+    #[arg(long)]
+    cy: Option<f64>,
+    /// Inner size of the bin as LENGTH,WIDTH,HEIGHT in mm [default: sized
+    /// for the part and the largest count].
+    #[arg(long, value_delimiter = ',')]
+    bin_inner_mm: Option<Vec<f64>>,
+    /// Wall thickness of the bin, mm.
+    #[arg(long, default_value_t = 10.0)]
+    bin_wall_mm: f64,
+    /// Random camera tilt, degrees (±), per image.
+    #[arg(long, default_value_t = 2.0)]
+    camera_jitter_deg: f64,
     /// Depth PNG unit in mm.
     #[arg(long, default_value_t = 0.1)]
     depth_scale: f64,
@@ -141,7 +158,30 @@ pub fn run(a: &SynthArgs) -> Result<()> {
     if images == 0 {
         bail!("--images must be at least 1");
     }
-    let k = Intrinsics::try_new(a.width, a.height, a.focal, a.focal, a.width as f64 / 2.0, a.height as f64 / 2.0)?;
+    let k = Intrinsics::try_new(
+        a.width,
+        a.height,
+        a.focal,
+        a.focal,
+        a.cx.unwrap_or(a.width as f64 / 2.0),
+        a.cy.unwrap_or(a.height as f64 / 2.0),
+    )?;
+    let bin = match &a.bin_inner_mm {
+        Some(v) => {
+            if v.len() != 3 || v.iter().any(|x| !(x.is_finite() && *x > 0.0)) || !(a.bin_wall_mm.is_finite() && a.bin_wall_mm > 0.0) {
+                bail!("--bin-inner-mm needs three positive lengths and --bin-wall-mm a positive thickness");
+            }
+            Some(BinSpec {
+                inner_m: [v[0] / 1000.0, v[1] / 1000.0, v[2] / 1000.0],
+                wall_m: a.bin_wall_mm / 1000.0,
+                floor_m: 0.02,
+            })
+        }
+        None => None,
+    };
+    if !(0.0..=20.0).contains(&a.camera_jitter_deg) {
+        bail!("--camera-jitter-deg must be in [0, 20], got {}", a.camera_jitter_deg);
+    }
     if !(a.depth_scale > 0.0 && a.depth_scale <= 10.0) {
         bail!("--depth-scale must be in (0, 10] mm, got {}", a.depth_scale);
     }
@@ -152,6 +192,8 @@ pub fn run(a: &SynthArgs) -> Result<()> {
     };
     let cfg = SceneConfig {
         intrinsics: k,
+        bin,
+        camera_jitter_deg: a.camera_jitter_deg,
         count_min: count.0,
         count_max: count.1,
         noise,

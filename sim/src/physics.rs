@@ -202,10 +202,21 @@ pub fn drop_pile(
     fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, iy / 2.0 + w / 2.0, wall_h / 2.0]);
     fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, -iy / 2.0 - w / 2.0, wall_h / 2.0]);
 
+    // Cells of each layer in a seeded random order, so a few small parts in
+    // a big bin spread over it instead of filling the first row.
+    let cells = nx * ny;
+    let mut order: Vec<usize> = Vec::with_capacity(params.count);
+    for _ in 0..layers {
+        let mut perm: Vec<usize> = (0..cells).collect();
+        for i in (1..cells).rev() {
+            perm.swap(i, rng.below(i + 1));
+        }
+        order.extend(perm);
+    }
     let mut handles = Vec::with_capacity(params.count);
     for k in 0..params.count {
-        let layer = k / (nx * ny);
-        let (cx, cy) = ((k % (nx * ny)) % nx, (k % (nx * ny)) / nx);
+        let layer = k / cells;
+        let (cx, cy) = (order[k] % nx, order[k] / nx);
         let jitter = |rng: &mut SplitMix64| (rng.next_f64() - 0.5) * 0.2 * cell;
         let x = -ix / 2.0 + (cx as f64 + 0.5) * (ix / nx as f64) + jitter(&mut rng);
         let y = -iy / 2.0 + (cy as f64 + 0.5) * (iy / ny as f64) + jitter(&mut rng);
