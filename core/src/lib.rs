@@ -16,10 +16,13 @@
 //!
 //! | module | what |
 //! |---|---|
+//! | [`bin`] | bin localisation: floor, inner rectangle, ROI |
+//! | [`camera`] | pinhole intrinsics, projection |
 //! | [`transform`] | rigid transforms, the BOP mm boundary |
 //! | [`wsvd`] | weighted Kabsch/SVD |
 //! | [`spatial`] | k-nearest and radius search |
 //! | [`cloud`] | voxel subsampling, PCA normals, farthest-point sampling |
+//! | [`depth`] | depth frames, organised back-projection, image normals |
 //! | [`icp`] | point-to-plane ICP with robust kernels |
 //! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
 //! | [`symmetry`] | discrete and continuous rotational symmetries |
@@ -29,7 +32,10 @@
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
 
+pub mod bin;
+pub mod camera;
 pub mod cloud;
+pub mod depth;
 pub mod icp;
 pub mod mesh;
 pub mod metrics;

@@ -168,7 +168,10 @@ pub fn run(a: &SynthArgs) -> Result<()> {
     )?;
     let bin = match &a.bin_inner_mm {
         Some(v) => {
-            if v.len() != 3 || v.iter().any(|x| !(x.is_finite() && *x > 0.0)) || !(a.bin_wall_mm.is_finite() && a.bin_wall_mm > 0.0) {
+            if v.len() != 3
+                || v.iter().any(|x| !(x.is_finite() && *x > 0.0))
+                || !(a.bin_wall_mm.is_finite() && a.bin_wall_mm > 0.0)
+            {
                 bail!("--bin-inner-mm needs three positive lengths and --bin-wall-mm a positive thickness");
             }
             Some(BinSpec {
