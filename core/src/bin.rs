@@ -200,7 +200,16 @@ fn finish_detection(frame: &DepthFrame, floor: crate::plane::Plane, params: &Bin
     let origin = Point3::from(z_axis * floor.offset);
     let flat: Vec<Vector2<f64>> =
         pts.iter().map(|p| Vector2::new((p - origin).dot(&x0), (p - origin).dot(&y0))).collect();
-    let (angle, min, max) = min_area_rectangle(&flat);
+    let (angle, _, _) = min_area_rectangle(&flat);
+    // Robust extent along the rectangle's axes: stray floor-height points
+    // (noise at the foot of a wall, a flying pixel) must not widen the bin.
+    let (ca, sa) = (angle.cos(), angle.sin());
+    let mut xs: Vec<f64> = flat.iter().map(|p| ca * p.x + sa * p.y).collect();
+    let mut ys: Vec<f64> = flat.iter().map(|p| -sa * p.x + ca * p.y).collect();
+    xs.sort_by(f64::total_cmp);
+    ys.sort_by(f64::total_cmp);
+    let q = |v: &[f64], f: f64| v[((v.len() - 1) as f64 * f).round() as usize];
+    let (min, max) = (Vector2::new(q(&xs, 0.005), q(&ys, 0.005)), Vector2::new(q(&xs, 0.995), q(&ys, 0.995)));
     let (c, sn) = (angle.cos(), angle.sin());
     let x_axis = x0 * c + y0 * sn;
     let y_axis = z_axis.cross(&x_axis);

@@ -25,6 +25,7 @@
 //! | [`depth`] | depth frames, organised back-projection, image normals |
 //! | [`icp`] | point-to-plane ICP with robust kernels |
 //! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
+//! | [`segment`] | zero-shot instance segmentation of the depth image |
 //! | [`symmetry`] | discrete and continuous rotational symmetries |
 //! | [`plane`] | plane fit and seeded RANSAC |
 //! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
@@ -42,6 +43,7 @@ pub mod metrics;
 pub mod plane;
 pub mod pyramid;
 pub mod rng;
+pub mod segment;
 pub mod spatial;
 pub mod symmetry;
 pub mod transform;

@@ -10,6 +10,7 @@
 mod bench;
 mod cad;
 mod eval;
+mod segment;
 mod synth;
 
 use std::path::PathBuf;
@@ -45,6 +46,9 @@ enum Command {
     /// piles of CAD or procedural parts, ray-cast depth with a
     /// structured-light noise model, masks and ground truth.
     Synth(synth::SynthArgs),
+    /// Localise the bin and segment the parts in every frame of a BOP
+    /// dataset; score the segments against the visible masks.
+    Segment(segment::SegmentArgs),
 }
 
 /// The model store directory: `--store`, else `$ZEROBP_STORE`, else the
@@ -84,6 +88,7 @@ fn main() -> ExitCode {
         Command::Bench(b) => bench::run(&b),
         Command::Eval(e) => eval::run(&e),
         Command::Synth(s) => synth::run(&s),
+        Command::Segment(s) => segment::run(&s),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! End-to-end tests of the `zerobp` binary: what an integrator types.
 
 mod eval;
+mod segment;
 mod synth;
 
 use std::path::{Path, PathBuf};

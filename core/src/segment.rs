@@ -1,0 +1,273 @@
+//! Zero-shot instance segmentation of the parts in the bin, on the depth
+//! image alone.
+//!
+//! No network and no part model are needed: two neighbouring pixels belong
+//! to the same part when their depths are continuous and the surface between
+//! them is smooth or convex. Touching parts meet in concave creases (their
+//! normals turn towards each other) or at depth jumps, so region growing over
+//! these links separates them; a part's own sharp convex edges stay linked.
+//! This is the locally-convex criterion of LCCP, applied on the pixel grid.
+//! Over-segmentation (one part split into faces) is tolerated: registration
+//! rejects fragments it cannot explain.
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::depth::DepthFrame;
+
+/// Settings of the region growing.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SegmentParams {
+    /// Largest distance of a neighbour from the pixel's tangent plane:
+    /// `abs + rel·z`, metres.
+    pub depth_jump_abs_m: f64,
+    pub depth_jump_rel: f64,
+    /// Neighbours whose normals differ by less than this are always linked…
+    pub smooth_deg: f64,
+    /// …and beyond it only across a convex edge, up to this angle.
+    pub convex_max_deg: f64,
+    /// Pixels whose surface is seen more obliquely than this never link.
+    pub max_view_angle_deg: f64,
+    /// Pixel step of the normal estimate.
+    pub normal_step: u32,
+    /// Segments with fewer pixels are dropped.
+    pub min_pixels: usize,
+}
+
+impl Default for SegmentParams {
+    fn default() -> Self {
+        Self {
+            depth_jump_abs_m: 0.0015,
+            depth_jump_rel: 0.002,
+            smooth_deg: 12.0,
+            convex_max_deg: 80.0,
+            max_view_angle_deg: 78.0,
+            normal_step: 2,
+            min_pixels: 150,
+        }
+    }
+}
+
+/// One instance candidate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    /// Pixel indices (row-major), sorted.
+    pub pixels: Vec<u32>,
+    /// (x, y, w, h) in pixels.
+    pub bbox: [u32; 4],
+    /// Mean depth, metres.
+    pub mean_depth_m: f64,
+}
+
+/// Segments the pixels of `roi` in `frame`, largest first.
+pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -> Vec<Segment> {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let normals = frame.normals(params.normal_step);
+    let cos_smooth = params.smooth_deg.to_radians().cos();
+    let cos_convex = params.convex_max_deg.to_radians().cos();
+    let min_facing = params.max_view_angle_deg.to_radians().cos();
+    let linked = |a: usize, b: usize| -> bool {
+        if !roi[a] || !roi[b] {
+            return false;
+        }
+        let za = frame.depth_at(a) as f64;
+        let tol = params.depth_jump_abs_m + params.depth_jump_rel * za;
+        let (Some(pa), Some(pb)) = (frame.point_at(a), frame.point_at(b)) else { return false };
+        let d: Vector3<f64> = pb - pa;
+        let (Some(na), Some(nb)) = (normals[a], normals[b]) else {
+            // Without normals (near holes) depth continuity alone decides.
+            return d.z.abs() <= tol;
+        };
+        // Silhouettes and flying pixels (mixed returns at occlusion edges)
+        // are seen almost edge-on: they never link, so they cannot bridge an
+        // upper part to the one below it.
+        let ray_a = pa.coords / pa.coords.norm();
+        let ray_b = pb.coords / pb.coords.norm();
+        if na.dot(&ray_a).abs() < min_facing || nb.dot(&ray_b).abs() < min_facing {
+            return false;
+        }
+        // Continuity off both tangent planes, so steep flanks (large depth
+        // steps between pixels) stay connected but occlusion steps do not.
+        if na.dot(&d).abs().max(nb.dot(&d).abs()) > tol {
+            return false;
+        }
+        let c = na.dot(&nb);
+        if c >= cos_smooth {
+            return true;
+        }
+        if c < cos_convex {
+            return false;
+        }
+        // Convex when the normals diverge along the step from a to b.
+        (nb - na).dot(&d) > 0.0
+    };
+    let mut label = vec![u32::MAX; w * h];
+    let mut segments = Vec::new();
+    let mut queue = Vec::new();
+    for start in 0..w * h {
+        if !roi[start] || label[start] != u32::MAX {
+            continue;
+        }
+        let id = segments.len() as u32;
+        label[start] = id;
+        queue.clear();
+        queue.push(start);
+        let mut pixels = Vec::new();
+        while let Some(i) = queue.pop() {
+            pixels.push(i as u32);
+            let (u, v) = (i % w, i / w);
+            let mut visit = |j: usize| {
+                if label[j] == u32::MAX && linked(i, j) {
+                    label[j] = id;
+                    queue.push(j);
+                }
+            };
+            if u > 0 {
+                visit(i - 1);
+            }
+            if u + 1 < w {
+                visit(i + 1);
+            }
+            if v > 0 {
+                visit(i - w);
+            }
+            if v + 1 < h {
+                visit(i + w);
+            }
+        }
+        segments.push(pixels);
+    }
+    let mut out: Vec<Segment> = segments
+        .into_iter()
+        .filter(|p| p.len() >= params.min_pixels)
+        .map(|mut pixels| {
+            pixels.sort_unstable();
+            let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+            let mut z = 0.0;
+            for &i in &pixels {
+                let (u, v) = (i % w as u32, i / w as u32);
+                u0 = u0.min(u);
+                v0 = v0.min(v);
+                u1 = u1.max(u);
+                v1 = v1.max(v);
+                z += frame.depth_at(i as usize) as f64;
+            }
+            let mean_depth_m = z / pixels.len() as f64;
+            Segment { bbox: [u0, v0, u1 - u0 + 1, v1 - v0 + 1], mean_depth_m, pixels }
+        })
+        .collect();
+    out.sort_by(|a, b| b.pixels.len().cmp(&a.pixels.len()).then(a.pixels[0].cmp(&b.pixels[0])));
+    out
+}
+
+/// Instance precision and recall of `segments` against ground-truth masks
+/// (pixel index lists) at IoU ≥ `min_iou`, one-to-one by descending IoU:
+/// (matched, segments, masks).
+pub fn segmentation_scores(segments: &[Segment], gt_masks: &[Vec<u32>], min_iou: f64) -> (usize, usize, usize) {
+    (segment_matches(segments, gt_masks, min_iou).len(), segments.len(), gt_masks.len())
+}
+
+/// The one-to-one (segment, mask) matches at IoU ≥ `min_iou`, greedily by
+/// descending IoU.
+pub fn segment_matches(segments: &[Segment], gt_masks: &[Vec<u32>], min_iou: f64) -> Vec<(usize, usize)> {
+    let mut pairs = Vec::new();
+    for (s, seg) in segments.iter().enumerate() {
+        for (g, gt) in gt_masks.iter().enumerate() {
+            let inter = sorted_intersection(&seg.pixels, gt);
+            if inter == 0 {
+                continue;
+            }
+            let iou = inter as f64 / (seg.pixels.len() + gt.len() - inter) as f64;
+            if iou >= min_iou {
+                pairs.push((iou, s, g));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let (mut used_s, mut used_g) = (vec![false; segments.len()], vec![false; gt_masks.len()]);
+    let mut matches = Vec::new();
+    for (_, s, g) in pairs {
+        if !used_s[s] && !used_g[g] {
+            used_s[s] = true;
+            used_g[g] = true;
+            matches.push((s, g));
+        }
+    }
+    matches
+}
+
+fn sorted_intersection(a: &[u32], b: &[u32]) -> usize {
+    let (mut i, mut j, mut n) = (0, 0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => i += 1,
+            std::cmp::Ordering::Greater => j += 1,
+            std::cmp::Ordering::Equal => {
+                n += 1;
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Intrinsics;
+
+    /// Two boxes on a floor at 1 m: one 4 cm tall, one touching it and 3 cm
+    /// tall, and a wedge (a convex roof) that must stay one segment.
+    fn frame() -> (DepthFrame, Vec<Vec<u32>>) {
+        let k = Intrinsics { width: 200, height: 120, fx: 250.0, fy: 250.0, cx: 100.0, cy: 60.0 };
+        let mut d = vec![1.0f32; 200 * 120];
+        let mut masks = vec![Vec::new(); 3];
+        for v in 0..120u32 {
+            for u in 0..200u32 {
+                let i = (v * 200 + u) as usize;
+                let z = if (20..60).contains(&u) && (30..90).contains(&v) {
+                    masks[0].push(i as u32);
+                    0.96
+                } else if (60..100).contains(&u) && (30..90).contains(&v) {
+                    masks[1].push(i as u32);
+                    0.97
+                } else if (130..180).contains(&u) && (30..90).contains(&v) {
+                    // A roof: ridge along v = 60, 28° flanks (depth grows
+                    // away from the ridge).
+                    masks[2].push(i as u32);
+                    0.93 + 0.002 * (v as f32 - 60.0).abs()
+                } else {
+                    1.0
+                };
+                d[i] = z;
+            }
+        }
+        (DepthFrame::try_new(k, d).expect("valid"), masks)
+    }
+
+    #[test]
+    fn touching_boxes_split_and_a_roof_stays_whole() {
+        let (f, masks) = frame();
+        let roi: Vec<bool> = f.depth_m().iter().map(|&z| z < 0.995).collect();
+        let segs = segment_depth(&f, &roi, &SegmentParams { min_pixels: 50, ..SegmentParams::default() });
+        let (matched, n_seg, n_gt) = segmentation_scores(&segs, &masks, 0.5);
+        assert_eq!(n_gt, 3);
+        assert_eq!(
+            matched,
+            3,
+            "{} segments: {:?}",
+            n_seg,
+            segs.iter().map(|s| (s.bbox, s.pixels.len())).collect::<Vec<_>>()
+        );
+        assert_eq!(n_seg, 3);
+    }
+
+    #[test]
+    fn scores_are_one_to_one() {
+        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0 };
+        let gt = vec![vec![1, 2, 3, 4], vec![10, 11]];
+        let s = vec![seg(vec![1, 2, 3]), seg(vec![1, 2, 3, 4]), seg(vec![20, 21])];
+        assert_eq!(segmentation_scores(&s, &gt, 0.5), (1, 3, 2));
+    }
+}

@@ -1,0 +1,60 @@
+//! `zerobp segment` on a small synthetic dataset.
+
+use super::{run, text};
+
+#[test]
+fn segments_a_synthetic_bin_and_scores_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("ds");
+    let o = run(&[
+        "synth",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--procedural",
+        "2",
+        "--procedural-start",
+        "3",
+        "--images",
+        "1",
+        "--count",
+        "5",
+        "--width",
+        "480",
+        "--height",
+        "384",
+        "--focal",
+        "400",
+        "--seed",
+        "4",
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let overlays = dir.path().join("overlays");
+    for extra in [&["--calibrated-bin"][..], &[][..]] {
+        let mut args = vec![
+            "segment",
+            "--dataset",
+            out.to_str().expect("utf8"),
+            "--overlay-dir",
+            overlays.to_str().expect("utf8"),
+        ];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "{stdout}{stderr}");
+        let summary = stdout.lines().last().expect("summary line");
+        assert!(summary.starts_with("segments "), "{summary}");
+        // Five well-separated parts per bin: some targets must be found.
+        let matched: usize = summary
+            .split("targets ")
+            .nth(1)
+            .and_then(|s| s.split('(').nth(1))
+            .and_then(|s| s.split(' ').next())
+            .and_then(|s| s.parse().ok())
+            .expect("matched count");
+        assert!(matched >= 1, "{summary}");
+    }
+    assert_eq!(std::fs::read_dir(&overlays).expect("overlays").count(), 2);
+    let o = run(&["segment", "--dataset", dir.path().join("nope").to_str().expect("utf8")]);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("nope"), "{:?}", text(&o));
+}
