@@ -19,14 +19,17 @@
 //! | [`bin`] | bin localisation: floor, inner rectangle, ROI |
 //! | [`camera`] | pinhole intrinsics, projection |
 //! | [`transform`] | rigid transforms, the BOP mm boundary |
+//! | [`verify`] | pose verification against depth, duplicate suppression |
 //! | [`wsvd`] | weighted Kabsch/SVD |
 //! | [`spatial`] | k-nearest and radius search |
 //! | [`cloud`] | voxel subsampling, PCA normals, farthest-point sampling |
 //! | [`depth`] | depth frames, organised back-projection, image normals |
+//! | [`fpfh`] | FPFH descriptors (the handcrafted backend) |
 //! | [`icp`] | point-to-plane ICP with robust kernels |
 //! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
 //! | [`segment`] | zero-shot instance segmentation of the depth image |
 //! | [`symmetry`] | discrete and continuous rotational symmetries |
+//! | [`pac`] | PAC registration: superpoints, position-aware refinement, hypotheses, ICP |
 //! | [`plane`] | plane fit and seeded RANSAC |
 //! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
 //! | [`metrics`] | ADD / ADD-S, BOP greedy matching, recall and pick precision |
@@ -37,9 +40,11 @@ pub mod bin;
 pub mod camera;
 pub mod cloud;
 pub mod depth;
+pub mod fpfh;
 pub mod icp;
 pub mod mesh;
 pub mod metrics;
+pub mod pac;
 pub mod plane;
 pub mod pyramid;
 pub mod rng;
@@ -47,4 +52,5 @@ pub mod segment;
 pub mod spatial;
 pub mod symmetry;
 pub mod transform;
+pub mod verify;
 pub mod wsvd;

@@ -9,6 +9,7 @@
 
 mod bench;
 mod cad;
+mod estimate;
 mod eval;
 mod segment;
 mod synth;
@@ -49,6 +50,10 @@ enum Command {
     /// Localise the bin and segment the parts in every frame of a BOP
     /// dataset; score the segments against the visible masks.
     Segment(segment::SegmentArgs),
+    /// Estimate 6D poses zero-shot from the CAD models in every frame of a
+    /// BOP dataset: bin, segmentation, PAC registration, verification; a BOP
+    /// result CSV and overlay pictures.
+    Estimate(estimate::EstimateArgs),
 }
 
 /// The model store directory: `--store`, else `$ZEROBP_STORE`, else the
@@ -89,6 +94,7 @@ fn main() -> ExitCode {
         Command::Eval(e) => eval::run(&e),
         Command::Synth(s) => synth::run(&s),
         Command::Segment(s) => segment::run(&s),
+        Command::Estimate(e) => estimate::run(&e),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

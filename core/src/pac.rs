@@ -1,0 +1,473 @@
+//! Position-Aware Correspondence (PAC) registration of a scene instance to
+//! a CAD model, behind a descriptor-backend trait.
+//!
+//! The method (ZeroBP, see REFERENCE.md): coarse superpoints with patch
+//! descriptors; an initial pose from the top-K cosine-similar superpoint
+//! pairs by weighted SVD; then N alternate refinement steps, each encoding
+//! every superpoint by its direction from the object centre under the
+//! current pose — v_s = normalize(p_s − t), v_o = normalize(R q_o) — and
+//! reweighting the similarity by their consistency (v_s·v_o + 1)/2 before
+//! re-solving; then hypothesis-and-verify on fine correspondences inside
+//! matched patches (one pose per superpoint pair, the pose with the most
+//! inliers wins) and a final point-to-plane ICP.
+//!
+//! The key decision is the seam: everything with a data-dependent shape
+//! (top-K, patches, SVD, verification, ICP) is here, and a backend only
+//! supplies descriptors and the position-aware similarity of one layer. The
+//! handcrafted backend (FPFH) multiplies cosine similarity by the
+//! consistency term; the learned backend runs the PA cross-attention layer
+//! there. The CAD side is computed once per model ([`PacModel`]).
+
+use nalgebra::{Point3, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::cloud::{farthest_point_sample, normals_pca, voxel_subsample};
+use crate::fpfh::fpfh;
+use crate::icp::{IcpParams, IcpReport, PlaneTarget, icp_point_to_plane};
+use crate::spatial::KdTree3;
+use crate::transform::Rigid3;
+use crate::wsvd::wsvd;
+
+/// Direction encodings of one layer: `v_s` per scene superpoint and `v_o`
+/// per model superpoint (unit vectors, camera frame).
+pub type Directions<'a> = (&'a [Vector3<f64>], &'a [Vector3<f64>]);
+
+/// Descriptors of fine points, and the similarity of one position-aware
+/// layer between coarse superpoints.
+pub trait DescriptorBackend {
+    /// Backend id, cached with the model's descriptors.
+    fn name(&self) -> &str;
+    /// L2-normalised descriptors of `points` (with unit `normals`), one row
+    /// per point; `voxel_m` is the fine sampling step.
+    fn describe(&self, points: &[Point3<f64>], normals: &[Vector3<f64>], voxel_m: f64) -> Vec<Vec<f32>>;
+    /// Similarity of scene superpoint i and model superpoint j at layer
+    /// `layer`, given their descriptors and direction encodings (`v_s[i]`,
+    /// `v_o[j]`, unit, camera frame); `None` directions = the first layer.
+    fn layer_similarity(
+        &self,
+        _layer: usize,
+        scene: &[Vec<f32>],
+        model: &[Vec<f32>],
+        directions: Option<Directions<'_>>,
+    ) -> Vec<Vec<f32>> {
+        scene
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                model
+                    .iter()
+                    .enumerate()
+                    .map(|(j, b)| {
+                        let cos: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+                        match directions {
+                            Some((vs, vo)) => cos * ((vs[i].dot(&vo[j]) + 1.0) / 2.0) as f32,
+                            None => cos,
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+}
+
+/// The handcrafted backend: FPFH at 5 voxels.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FpfhBackend;
+
+impl DescriptorBackend for FpfhBackend {
+    fn name(&self) -> &str {
+        "fpfh-v1"
+    }
+    fn describe(&self, points: &[Point3<f64>], normals: &[Vector3<f64>], voxel_m: f64) -> Vec<Vec<f32>> {
+        fpfh(points, normals, 5.0 * voxel_m).into_iter().map(|d| d.to_vec()).collect()
+    }
+}
+
+/// Settings of the matcher.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PacParams {
+    /// Fine voxel as a fraction of the diameter.
+    pub voxel_frac: f64,
+    /// Superpoints on the model (the scene gets proportionally fewer).
+    pub model_superpoints: usize,
+    /// Pairs used by each weighted SVD.
+    pub top_k: usize,
+    /// Alternate refinement steps (the paper's N = 3).
+    pub refine_steps: usize,
+    /// The position-consistency reweighting (off = the paper's "no PE").
+    pub position_aware: bool,
+    /// Superpoint pairs turned into pose hypotheses.
+    pub hypotheses: usize,
+    /// Inlier distance of hypothesis verification, in voxels.
+    pub inlier_voxels: f64,
+    /// Best distinct hypotheses refined by ICP.
+    pub icp_starts: usize,
+}
+
+impl Default for PacParams {
+    fn default() -> Self {
+        Self {
+            voxel_frac: 0.03,
+            model_superpoints: 96,
+            top_k: 64,
+            refine_steps: 3,
+            position_aware: true,
+            hypotheses: 128,
+            inlier_voxels: 1.5,
+            icp_starts: 8,
+        }
+    }
+}
+
+/// Why registration failed.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum PacError {
+    #[error("{found} points after voxel subsampling, at least {required} needed")]
+    TooFewPoints { found: usize, required: usize },
+    #[error("no pose hypothesis could be solved (degenerate correspondences)")]
+    NoHypothesis,
+    #[error("model has {points} points but {normals} normals")]
+    NormalsMismatch { points: usize, normals: usize },
+}
+
+/// One side of the matching: fine points, normals, descriptors, superpoints
+/// and their patches. Model clouds are centred on their centroid.
+#[derive(Debug, Clone)]
+struct Side {
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+    desc: Vec<Vec<f32>>,
+    coarse: Vec<usize>,
+    patches: Vec<Vec<usize>>,
+    coarse_desc: Vec<Vec<f32>>,
+}
+
+fn build_side(
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+    backend: &dyn DescriptorBackend,
+    voxel: f64,
+    superpoints: usize,
+) -> Side {
+    let desc = backend.describe(&points, &normals, voxel);
+    let coarse = farthest_point_sample(&points, superpoints, 0);
+    let coarse_pts: Vec<Point3<f64>> = coarse.iter().map(|&i| points[i]).collect();
+    let tree = KdTree3::new(&coarse_pts);
+    let mut patches = vec![Vec::new(); coarse.len()];
+    for (i, p) in points.iter().enumerate() {
+        if let Some(n) = tree.nearest(p) {
+            patches[n.index].push(i);
+        }
+    }
+    let dim = desc.first().map_or(0, Vec::len);
+    let coarse_desc = patches
+        .iter()
+        .map(|patch| {
+            let mut m = vec![0f32; dim];
+            for &i in patch {
+                for (a, b) in m.iter_mut().zip(&desc[i]) {
+                    *a += b;
+                }
+            }
+            let n = m.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            m.iter_mut().for_each(|x| *x /= n);
+            m
+        })
+        .collect();
+    Side { points, normals, desc, coarse, patches, coarse_desc }
+}
+
+/// The CAD side, prepared once per model and reused for every instance.
+#[derive(Debug)]
+pub struct PacModel {
+    side: Side,
+    /// Centroid of the model points (model frame): the origin of the
+    /// direction encodings.
+    centroid: Point3<f64>,
+    pub diameter_m: f64,
+    pub voxel_m: f64,
+    tree: KdTree3,
+}
+
+impl PacModel {
+    /// From dense surface samples with normals (model frame, metres).
+    pub fn new(
+        samples: &[Point3<f64>],
+        normals: &[Vector3<f64>],
+        diameter_m: f64,
+        backend: &dyn DescriptorBackend,
+        params: &PacParams,
+    ) -> Result<Self, PacError> {
+        if samples.len() != normals.len() {
+            return Err(PacError::NormalsMismatch { points: samples.len(), normals: normals.len() });
+        }
+        let voxel = params.voxel_frac * diameter_m;
+        let vs = voxel_subsample(samples, voxel).map_err(|_| PacError::TooFewPoints { found: 0, required: 20 })?;
+        // Each voxel keeps the normal of its first sample (CAD normals are exact).
+        let mut vox_normals = vec![None; vs.points.len()];
+        for (i, &a) in vs.assignment.iter().enumerate() {
+            if a != u32::MAX && vox_normals[a as usize].is_none() {
+                vox_normals[a as usize] = Some(normals[i]);
+            }
+        }
+        let normals: Vec<Vector3<f64>> = vox_normals.into_iter().map(|n| n.unwrap_or_else(Vector3::z)).collect();
+        if vs.points.len() < 20 {
+            return Err(PacError::TooFewPoints { found: vs.points.len(), required: 20 });
+        }
+        let centroid =
+            Point3::from(vs.points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / vs.points.len() as f64);
+        let centred: Vec<Point3<f64>> = vs.points.iter().map(|p| Point3::from(p - centroid)).collect();
+        let side = build_side(centred, normals, backend, voxel, params.model_superpoints);
+        let tree = KdTree3::new(&side.points);
+        Ok(Self { side, centroid, diameter_m, voxel_m: voxel, tree })
+    }
+
+    /// Fine model points (centred frame) — for ICP and verification.
+    pub fn fine_points_in_model(&self) -> Vec<Point3<f64>> {
+        self.side.points.iter().map(|p| p + self.centroid.coords).collect()
+    }
+
+    pub fn fine_normals(&self) -> &[Vector3<f64>] {
+        &self.side.normals
+    }
+}
+
+/// A registered instance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PacResult {
+    pub camera_from_model: Rigid3,
+    /// Scene fine points within the inlier distance of the model.
+    pub inliers: usize,
+    pub inlier_fraction: f64,
+    pub icp: Option<IcpReport>,
+}
+
+fn top_pairs(sim: &[Vec<f32>], k: usize) -> Vec<(usize, usize, f32)> {
+    let mut all: Vec<(usize, usize, f32)> =
+        sim.iter().enumerate().flat_map(|(i, row)| row.iter().enumerate().map(move |(j, &s)| (i, j, s))).collect();
+    let k = k.min(all.len());
+    if k == 0 {
+        return all;
+    }
+    all.select_nth_unstable_by(k - 1, |a, b| b.2.total_cmp(&a.2));
+    all.truncate(k);
+    all.sort_by(|a, b| b.2.total_cmp(&a.2).then(a.0.cmp(&b.0)).then(a.1.cmp(&b.1)));
+    all
+}
+
+/// camera_from_centred from coarse pairs by weighted SVD.
+fn solve(scene: &Side, model: &Side, pairs: &[(usize, usize, f32)]) -> Option<Rigid3> {
+    let src: Vec<Point3<f64>> = pairs.iter().map(|&(_, j, _)| model.points[model.coarse[j]]).collect();
+    let dst: Vec<Point3<f64>> = pairs.iter().map(|&(i, _, _)| scene.points[scene.coarse[i]]).collect();
+    let w: Vec<f64> = pairs.iter().map(|&(_, _, s)| s.max(0.0) as f64).collect();
+    wsvd(&src, &dst, Some(&w)).ok()
+}
+
+/// Registers the scene instance `scene_points` (camera frame, metres) to
+/// `model`. Returns `camera_from_model`.
+pub fn register(
+    model: &PacModel,
+    scene_points: &[Point3<f64>],
+    backend: &dyn DescriptorBackend,
+    params: &PacParams,
+) -> Result<PacResult, PacError> {
+    let voxel = model.voxel_m;
+    let vs = voxel_subsample(scene_points, voxel).map_err(|_| PacError::TooFewPoints { found: 0, required: 20 })?;
+    if vs.points.len() < 20 {
+        return Err(PacError::TooFewPoints { found: vs.points.len(), required: 20 });
+    }
+    let normals = normals_pca(&vs.points, 10, &Point3::origin()).map_err(|_| PacError::NoHypothesis)?;
+    let n_coarse = (params.model_superpoints * vs.points.len() / model.side.points.len().max(1))
+        .clamp(8, params.model_superpoints);
+    let scene = build_side(vs.points, normals, backend, voxel, n_coarse);
+    let m = &model.side;
+
+    // Initial pose from plain similarity, then the alternate refinement.
+    let mut sim = backend.layer_similarity(0, &scene.coarse_desc, &m.coarse_desc, None);
+    let mut pose = solve(&scene, m, &top_pairs(&sim, params.top_k));
+    if params.position_aware {
+        for layer in 1..=params.refine_steps {
+            let Some(p) = pose else { break };
+            let t = p.translation.vector;
+            let v_s: Vec<Vector3<f64>> = scene
+                .coarse
+                .iter()
+                .map(|&i| (scene.points[i].coords - t).try_normalize(1e-12).unwrap_or_else(Vector3::z))
+                .collect();
+            let v_o: Vec<Vector3<f64>> = m
+                .coarse
+                .iter()
+                .map(|&j| (p.rotation * m.points[j].coords).try_normalize(1e-12).unwrap_or_else(Vector3::z))
+                .collect();
+            sim = backend.layer_similarity(layer, &scene.coarse_desc, &m.coarse_desc, Some((&v_s, &v_o)));
+            pose = solve(&scene, m, &top_pairs(&sim, params.top_k)).or(pose);
+        }
+    }
+
+    // Hypotheses: one per top superpoint pair from its fine correspondences.
+    let mut hypotheses: Vec<Rigid3> = pose.into_iter().collect();
+    for (i, j, _) in top_pairs(&sim, params.hypotheses) {
+        let (ps, po) = (&scene.patches[i], &m.patches[j]);
+        if ps.len() < 3 || po.len() < 3 {
+            continue;
+        }
+        let mut src = Vec::with_capacity(ps.len());
+        let mut dst = Vec::with_capacity(ps.len());
+        let mut w = Vec::with_capacity(ps.len());
+        for &a in ps {
+            let (best, s) = po
+                .iter()
+                .map(|&b| (b, scene.desc[a].iter().zip(&m.desc[b]).map(|(x, y)| x * y).sum::<f32>()))
+                .max_by(|x, y| x.1.total_cmp(&y.1))
+                .unwrap_or((po[0], 0.0));
+            src.push(m.points[best]);
+            dst.push(scene.points[a]);
+            w.push(s.max(0.0) as f64);
+        }
+        if let Ok(h) = wsvd(&src, &dst, Some(&w)) {
+            hypotheses.push(h);
+        }
+    }
+    let thr = params.inlier_voxels * voxel;
+    let count = |camera_from_centred: &Rigid3, thr: f64| {
+        let inv = camera_from_centred.inverse();
+        scene.points.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
+    };
+    let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, count(h, thr))).collect();
+    if scored.is_empty() {
+        return Err(PacError::NoHypothesis);
+    }
+    scored.sort_by_key(|s| std::cmp::Reverse(s.1));
+
+    // ICP from the best few hypotheses (a flipped or slid start can have
+    // nearly as many loose inliers as the right one); the refined pose that
+    // explains the most scene points tightly wins.
+    let target = PlaneTarget::new(&m.points, &m.normals).map_err(|_| PacError::NoHypothesis)?;
+    let icp_params = IcpParams { max_correspondence_m: 3.0 * thr, ..IcpParams::for_diameter(model.diameter_m) };
+    let icp_coarse = IcpParams {
+        max_correspondence_m: 0.15 * model.diameter_m,
+        kernel: crate::icp::RobustKernel::Huber { scale_m: thr },
+        ..icp_params
+    };
+    let tight = 0.5 * voxel;
+    // Two-sided agreement: the share of scene points on the model, times the
+    // share of camera-facing model points with a scene point near them (a
+    // flipped plate explains the scene but predicts surface where none is).
+    let scene_tree = KdTree3::new(&scene.points);
+    let agreement = |camera_from_centred: &Rigid3| {
+        let on_model = count(camera_from_centred, tight) as f64 / scene.points.len() as f64;
+        let (mut facing, mut covered) = (0usize, 0usize);
+        for (p, n) in m.points.iter().zip(&m.normals) {
+            let pc = camera_from_centred * p;
+            if (camera_from_centred.rotation * n).dot(&pc.coords) < 0.0 {
+                facing += 1;
+                if scene_tree.nearest(&pc).is_some_and(|nb| nb.distance <= thr) {
+                    covered += 1;
+                }
+            }
+        }
+        on_model * covered as f64 / facing.max(1) as f64
+    };
+    let mut best: Option<(Rigid3, f64, Option<IcpReport>)> = None;
+    let mut tried: Vec<Rigid3> = Vec::new();
+    for (h, _) in scored.iter() {
+        if tried.len() >= params.icp_starts.max(1) {
+            break;
+        }
+        // Skip starts within 2° and a voxel of one already refined.
+        if tried.iter().any(|t| {
+            t.rotation.angle_to(&h.rotation) < 0.035 && (t.translation.vector - h.translation.vector).norm() < voxel
+        }) {
+            continue;
+        }
+        tried.push(*h);
+        // Coarse then fine: a Huber pass with wide correspondences pulls the
+        // whole part into its basin, the robust pass then settles it.
+        let coarse = icp_point_to_plane(&scene.points, &target, &h.inverse(), &icp_coarse)
+            .map(|r| r.target_from_source)
+            .unwrap_or_else(|_| h.inverse());
+        let (pose, report) = match icp_point_to_plane(&scene.points, &target, &coarse, &icp_params) {
+            Ok(r) => (r.target_from_source.inverse(), Some(r)),
+            Err(_) => (coarse.inverse(), None),
+        };
+        let a = agreement(&pose);
+        if best.as_ref().is_none_or(|b| a > b.1) {
+            best = Some((pose, a, report));
+        }
+    }
+    let (camera_from_centred, _, icp) = best.ok_or(PacError::NoHypothesis)?;
+    let inliers_final = count(&camera_from_centred, thr);
+    let camera_from_model =
+        camera_from_centred * Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
+    Ok(PacResult {
+        camera_from_model,
+        inliers: inliers_final,
+        inlier_fraction: inliers_final as f64 / scene.points.len() as f64,
+        icp,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::TriMesh;
+
+    fn bracket() -> TriMesh {
+        let p = Point3::new;
+        TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.08, 0.04, 0.006))
+            .merged(&TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.006, 0.04, 0.05)))
+            .merged(&TriMesh::cuboid(p(0.05, 0.01, 0.006), p(0.065, 0.02, 0.02)))
+    }
+
+    /// The camera-facing half of the part at `camera_from_model`: a partial
+    /// view as a depth camera sees it.
+    fn view(mesh: &TriMesh, camera_from_model: &Rigid3) -> Vec<Point3<f64>> {
+        let s = mesh.sample_surface(6000, 9);
+        s.points
+            .iter()
+            .zip(&s.normals)
+            .map(|(p, n)| (camera_from_model * p, camera_from_model.rotation * n))
+            .filter(|(p, n)| n.dot(&p.coords) < 0.0)
+            .map(|(p, _)| p)
+            .collect()
+    }
+
+    #[test]
+    fn registers_a_partial_view_of_an_asymmetric_part() {
+        let mesh = bracket();
+        let d = mesh.diameter();
+        let samples = mesh.sample_surface(20_000, 1);
+        let model =
+            PacModel::new(&samples.points, &samples.normals, d, &FpfhBackend, &PacParams::default()).expect("model");
+        let mut ok = 0;
+        let poses = [
+            Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
+            Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
+            Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
+        ];
+        for truth in poses {
+            let scene = view(&mesh, &truth);
+            let r = register(&model, &scene, &FpfhBackend, &PacParams::default()).expect("registers");
+            // The benchmark's criterion: ADD below 10 % of the diameter.
+            let add = crate::metrics::add(mesh.vertices(), &r.camera_from_model, &truth);
+            if add < 0.1 * d {
+                ok += 1;
+            }
+        }
+        assert!(ok >= 2, "only {ok} of 3 views registered");
+    }
+
+    #[test]
+    fn too_small_an_instance_is_an_error() {
+        let mesh = bracket();
+        let s = mesh.sample_surface(5000, 1);
+        let model =
+            PacModel::new(&s.points, &s.normals, mesh.diameter(), &FpfhBackend, &PacParams::default()).expect("model");
+        let few = vec![Point3::new(0.0, 0.0, 0.5); 5];
+        assert!(matches!(
+            register(&model, &few, &FpfhBackend, &PacParams::default()),
+            Err(PacError::TooFewPoints { .. })
+        ));
+    }
+}

@@ -1,0 +1,196 @@
+//! `zerobp estimate`: the zero-shot pose pipeline on the frames of a BOP
+//! dataset — bin, segmentation, PAC registration (handcrafted FPFH backend),
+//! verification — writing a BOP result CSV and overlay pictures.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use nalgebra::{Point3, Vector3};
+use zerobp_bop::dataset::{Dataset, FrameRef, model_path};
+use zerobp_bop::results::{PoseEstimate, write_results_csv};
+use zerobp_cad::load::{Units, load_mesh};
+use zerobp_cad::store::{PrepareParams, prepare_body};
+use zerobp_core::bin::BinPrior;
+use zerobp_core::depth::DepthFrame;
+use zerobp_core::pac::{FpfhBackend, PacModel, PacParams, register};
+use zerobp_core::segment::SegmentParams;
+use zerobp_core::symmetry::Symmetries;
+use zerobp_core::transform::Rigid3;
+use zerobp_core::verify::{suppress_duplicates, verify_pose};
+
+use crate::segment::{recorded_bin, segment_frame};
+
+#[derive(Debug, Args)]
+pub struct EstimateArgs {
+    /// BOP dataset directory (its models/ hold the CAD models).
+    #[arg(long)]
+    scene: PathBuf,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Result CSV (BOP format).
+    #[arg(long)]
+    out: PathBuf,
+    /// Use the bin box the dataset records instead of detecting it.
+    #[arg(long)]
+    calibrated_bin: bool,
+    /// Switch off the position-aware reweighting (the paper's ablation).
+    #[arg(long)]
+    no_position_aware: bool,
+    /// Register at most this many segments per frame (largest first).
+    #[arg(long, default_value_t = 12)]
+    max_instances: usize,
+    /// Only the first N frames.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Write one overlay PNG per frame into this folder.
+    #[arg(long)]
+    overlay_dir: Option<PathBuf>,
+}
+
+struct Model {
+    pac: PacModel,
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+    diameter_m: f64,
+    symmetries: Symmetries,
+}
+
+fn load_model(root: &std::path::Path, obj_id: u32, params: &PacParams) -> Result<Model> {
+    let path = model_path(root, obj_id);
+    let mesh = load_mesh(&path, Units::Millimetres)?.mesh;
+    let body =
+        prepare_body(&mesh, &PrepareParams::default()).with_context(|| format!("preparing {}", path.display()))?;
+    let pac = PacModel::new(&body.samples.points, &body.samples.normals, body.diameter_m, &FpfhBackend, params)
+        .with_context(|| format!("PAC model of {}", path.display()))?;
+    let points = pac.fine_points_in_model();
+    let normals = pac.fine_normals().to_vec();
+    Ok(Model { pac, points, normals, diameter_m: body.diameter_m, symmetries: body.symmetries })
+}
+
+pub fn run(a: &EstimateArgs) -> Result<()> {
+    let ds = Dataset::open(&a.scene, &a.split)?;
+    let params = PacParams { position_aware: !a.no_position_aware, ..PacParams::default() };
+    let frames: Vec<&FrameRef> = ds.frames().iter().take(a.limit.unwrap_or(usize::MAX)).collect();
+    let mut models: BTreeMap<u32, Model> = BTreeMap::new();
+    let mut results = Vec::new();
+    let (mut total_s, mut instances) = (0.0, 0usize);
+    for (n, f) in frames.iter().enumerate() {
+        // The objects to look for: those of the scene (BOP's target list).
+        let mut obj_ids: Vec<u32> = f.gt.iter().map(|g| g.obj_id).collect();
+        obj_ids.sort_unstable();
+        obj_ids.dedup();
+        for &id in &obj_ids {
+            if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(id) {
+                slot.insert(load_model(&a.scene, id, &params)?);
+            }
+        }
+        let prior = if a.calibrated_bin {
+            BinPrior::Calibrated(recorded_bin(&a.scene, &a.split, f)?)
+        } else {
+            BinPrior::Detect
+        };
+        let t = Instant::now();
+        let mut frame_estimates: Vec<(u32, Rigid3, f64)> = Vec::new();
+        let mut depth_for_overlay: Option<DepthFrame> = None;
+        for &obj_id in &obj_ids {
+            let model = &models[&obj_id];
+            let (df, _det, segs) = match segment_frame(&ds, f, &prior, Some(model.diameter_m), SegmentParams::default())
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("[{}/{}] scene {} image {}: NoPick: {e:#}", n + 1, frames.len(), f.scene_id, f.im_id);
+                    continue;
+                }
+            };
+            let mut poses = Vec::new();
+            for seg in segs.iter().take(a.max_instances) {
+                let pts: Vec<Point3<f64>> = seg.pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
+                let Ok(r) = register(&model.pac, &pts, &FpfhBackend, &params) else { continue };
+                let tol = (0.02 * model.diameter_m).max(0.002);
+                let v = verify_pose(&df, &model.points, &model.normals, &r.camera_from_model, tol);
+                poses.push((r.camera_from_model, v.score * r.inlier_fraction.sqrt()));
+                instances += 1;
+            }
+            let keep = suppress_duplicates(
+                &poses,
+                0.1 * model.diameter_m,
+                0.5,
+                !model.symmetries.continuous.is_empty(),
+                &model.symmetries.discrete,
+            );
+            for k in keep {
+                frame_estimates.push((obj_id, poses[k].0, poses[k].1));
+            }
+            depth_for_overlay.get_or_insert(df);
+        }
+        let dt = t.elapsed().as_secs_f64();
+        total_s += dt;
+        for (obj_id, pose, score) in &frame_estimates {
+            results.push(PoseEstimate::from_camera_from_model(f.scene_id, f.im_id, *obj_id, *score, pose, dt));
+        }
+        if let (Some(dir), Some(df)) = (&a.overlay_dir, &depth_for_overlay) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            let path = dir.join(format!("{:06}_{:06}.png", f.scene_id, f.im_id));
+            overlay(df, &frame_estimates, &models)
+                .save(&path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        eprintln!(
+            "[{}/{}] scene {} image {}: {} poses, best score {:.2}, {:.2} s",
+            n + 1,
+            frames.len(),
+            f.scene_id,
+            f.im_id,
+            frame_estimates.len(),
+            frame_estimates.iter().map(|e| e.2).fold(0.0, f64::max),
+            dt
+        );
+    }
+    write_results_csv(&a.out, &results)?;
+    eprintln!(
+        "wrote {} estimates for {} frames to {} ({:.2} s per frame, {:.0} ms per registered instance)",
+        results.len(),
+        frames.len(),
+        a.out.display(),
+        total_s / frames.len().max(1) as f64,
+        total_s / instances.max(1) as f64 * 1e3
+    );
+    Ok(())
+}
+
+/// Depth in gray with each estimate's model points drawn, red (score 0) to
+/// green (score 1).
+fn overlay(df: &DepthFrame, estimates: &[(u32, Rigid3, f64)], models: &BTreeMap<u32, Model>) -> image::RgbImage {
+    let (w, h) = (df.width(), df.height());
+    let valid: Vec<f32> = df.depth_m().iter().copied().filter(|&z| z > 0.0).collect();
+    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = valid.iter().copied().fold(0.0, f32::max);
+    let mut img = image::RgbImage::from_fn(w, h, |u, v| {
+        let z = df.depth_at((v * w + u) as usize);
+        let g = if z > 0.0 { (220.0 - 180.0 * (z - lo) / (hi - lo).max(1e-6)) as u8 } else { 0 };
+        image::Rgb([g, g, g])
+    });
+    for (obj_id, pose, score) in estimates {
+        let Some(m) = models.get(obj_id) else { continue };
+        let c = image::Rgb([(255.0 * (1.0 - score)) as u8, (255.0 * score) as u8, 40]);
+        for (p, n) in m.points.iter().zip(&m.normals) {
+            let pc = pose * p;
+            if (pose.rotation * n).dot(&pc.coords) >= 0.0 {
+                continue;
+            }
+            if let Some(px) = df.intrinsics.project(&pc) {
+                // 3×3 dots: visible at a glance on a full-size frame.
+                for (du, dv) in [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (1, 1), (-1, 1), (1, -1)] {
+                    let (u, v) = (px.x.round() as i64 + du, px.y.round() as i64 + dv);
+                    if u >= 0 && v >= 0 && (u as u32) < w && (v as u32) < h {
+                        img.put_pixel(u as u32, v as u32, c);
+                    }
+                }
+            }
+        }
+    }
+    img
+}

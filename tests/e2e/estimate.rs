@@ -1,0 +1,53 @@
+//! `zerobp estimate` then `zerobp eval` on a small synthetic dataset.
+
+use super::{run, text};
+
+#[test]
+fn estimate_writes_results_that_eval_reads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dir.path().join("ds");
+    let o = run(&[
+        "synth",
+        "--out",
+        ds.to_str().expect("utf8"),
+        "--procedural",
+        "1",
+        "--procedural-start",
+        "4",
+        "--images",
+        "1",
+        "--count",
+        "4",
+        "--width",
+        "480",
+        "--height",
+        "384",
+        "--focal",
+        "420",
+        "--seed",
+        "2",
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let csv = dir.path().join("results.csv");
+    let overlays = dir.path().join("overlays");
+    let o = run(&[
+        "estimate",
+        "--scene",
+        ds.to_str().expect("utf8"),
+        "--out",
+        csv.to_str().expect("utf8"),
+        "--calibrated-bin",
+        "--overlay-dir",
+        overlays.to_str().expect("utf8"),
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    assert!(err.contains("[1/1]"), "progress: {err}");
+    let rows = zerobp_bop::results::read_results_csv(&csv).expect("valid BOP result CSV");
+    assert!(!rows.is_empty(), "some pose is estimated");
+    assert!(rows.iter().all(|r| (0.0..=1.0).contains(&r.score) && r.time_s > 0.0));
+    assert_eq!(std::fs::read_dir(&overlays).expect("overlays").count(), 1);
+    let o = run(&["eval", "--dataset", ds.to_str().expect("utf8"), "--results", csv.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert!(text(&o).0.contains("pick precision"), "{:?}", text(&o));
+}
