@@ -136,7 +136,7 @@ pub fn load_mesh_bytes(path: &Path, bytes: &[u8], units: Units, limits: SizeLimi
     let scale = units.to_metres();
     let vertices = vertices.into_iter().map(|v| v * scale).collect();
     let geometry = |source| LoadError::Geometry { path: path.to_owned(), format, units, source };
-    let mesh = TriMesh::try_new(vertices, triangles).map_err(geometry)?;
+    let mesh = TriMesh::try_new(vertices, triangles).map_err(geometry)?.oriented_outward();
     mesh.check_size(limits).map_err(geometry)?;
     Ok(LoadedMesh { mesh, format, units, source_sha256: sha256_hex(bytes) })
 }

@@ -29,8 +29,9 @@ use zerobp_core::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
 use crate::load::{LoadError, Units, load_mesh_bytes, sha256_hex};
 
 /// Version of the artifact layout and of the meaning of its fields. Bump it
-/// whenever either changes: older artifacts are then rebuilt.
-pub const FORMAT_VERSION: u32 = 1;
+/// whenever either changes: older artifacts are then rebuilt. (2: meshes
+/// wound inside out are flipped outward on load.)
+pub const FORMAT_VERSION: u32 = 2;
 const MAGIC: &[u8; 8] = b"ZBPMODEL";
 /// File extension of artifacts in a store directory.
 pub const EXTENSION: &str = "zbpm";

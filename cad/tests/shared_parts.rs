@@ -45,6 +45,8 @@ fn every_shared_part_loads_with_plausible_geometry() {
     for p in parts {
         let m = load_mesh(&p, Units::Millimetres).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(m.format, MeshFormat::StlBinary, "{}", p.display());
+        // ITODD obj_18 is exported inside out; the loader flips it.
+        assert!(m.mesh.signed_volume() > 0.0, "{} is wound inward", p.display());
         let d = m.mesh.diameter();
         // The README: bounding boxes from 15×20×50 mm to 118×179×69 mm.
         assert!((0.05..0.2).contains(&d), "{}: diameter {d}", p.display());

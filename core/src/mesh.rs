@@ -230,6 +230,30 @@ impl TriMesh {
         SurfaceSamples { points, normals }
     }
 
+    /// Signed volume enclosed by the triangles (divergence theorem), m³:
+    /// positive for a closed mesh wound outward, negative for one wound
+    /// inward.
+    pub fn signed_volume(&self) -> f64 {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = self.corners(t);
+                a.coords.dot(&b.coords.cross(&c.coords)) / 6.0
+            })
+            .sum()
+    }
+
+    /// The mesh wound outward: CAD exports with every triangle inside out
+    /// (negative volume) are flipped, so face normals point out of the part
+    /// — descriptors and visibility tests depend on it.
+    pub fn oriented_outward(self) -> Self {
+        if self.signed_volume() >= 0.0 {
+            return self;
+        }
+        let triangles = self.triangles.iter().map(|t| [t[0], t[2], t[1]]).collect();
+        Self { vertices: self.vertices, triangles }
+    }
+
     /// The mesh with every vertex mapped by `a_from_model`.
     pub fn transformed(&self, a_from_model: &crate::transform::Rigid3) -> Self {
         Self { vertices: self.vertices.iter().map(|v| a_from_model * v).collect(), triangles: self.triangles.clone() }
@@ -304,6 +328,19 @@ mod tests {
         assert!((m.diameter() - d).abs() < 1e-15);
         assert!((m.surface_centroid() - Point3::new(0.015, 0.01, 0.005)).norm() < 1e-12);
         assert!(m.check_size(SizeLimits::default()).is_ok());
+    }
+
+    #[test]
+    fn inside_out_meshes_are_flipped() {
+        let m = unit_box();
+        assert!((m.signed_volume() - 0.03 * 0.02 * 0.01).abs() < 1e-15);
+        let inverted =
+            TriMesh::try_new(m.vertices().to_vec(), m.triangles().iter().map(|t| [t[0], t[2], t[1]]).collect())
+                .expect("valid");
+        assert!(inverted.signed_volume() < 0.0);
+        let fixed = inverted.oriented_outward();
+        assert_eq!(fixed.signed_volume(), m.signed_volume());
+        assert_eq!(m.clone().oriented_outward(), m);
     }
 
     #[test]

@@ -45,9 +45,28 @@ pub struct EstimateArgs {
     /// Only the first N frames.
     #[arg(long)]
     limit: Option<usize>,
+    /// Only these scenes (comma-separated ids).
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<u32>,
     /// Write one overlay PNG per frame into this folder.
     #[arg(long)]
     overlay_dir: Option<PathBuf>,
+    /// Write each registered segment as an ASCII PLY point cloud (camera
+    /// frame, mm) named SCENE_IMAGE_OBJ_K.ply, so peer methods can be run
+    /// on exactly the same instance clouds.
+    #[arg(long)]
+    export_segments: Option<PathBuf>,
+}
+
+fn write_cloud_ply(path: &std::path::Path, points: &[Point3<f64>]) -> Result<()> {
+    let mut s = format!(
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+        points.len()
+    );
+    for p in points {
+        s += &format!("{:.3} {:.3} {:.3}\n", p.x * 1000.0, p.y * 1000.0, p.z * 1000.0);
+    }
+    zerobp_cad::store::write_atomic(path, s.as_bytes()).with_context(|| format!("cannot write {}", path.display()))
 }
 
 struct Model {
@@ -73,7 +92,12 @@ fn load_model(root: &std::path::Path, obj_id: u32, params: &PacParams) -> Result
 pub fn run(a: &EstimateArgs) -> Result<()> {
     let ds = Dataset::open(&a.scene, &a.split)?;
     let params = PacParams { position_aware: !a.no_position_aware, ..PacParams::default() };
-    let frames: Vec<&FrameRef> = ds.frames().iter().take(a.limit.unwrap_or(usize::MAX)).collect();
+    let frames: Vec<&FrameRef> = ds
+        .frames()
+        .iter()
+        .filter(|f| a.scenes.is_empty() || a.scenes.contains(&f.scene_id))
+        .take(a.limit.unwrap_or(usize::MAX))
+        .collect();
     let mut models: BTreeMap<u32, Model> = BTreeMap::new();
     let mut results = Vec::new();
     let (mut total_s, mut instances) = (0.0, 0usize);
@@ -106,8 +130,15 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
                 }
             };
             let mut poses = Vec::new();
-            for seg in segs.iter().take(a.max_instances) {
+            for (k, seg) in segs.iter().take(a.max_instances).enumerate() {
                 let pts: Vec<Point3<f64>> = seg.pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
+                if let Some(dir) = &a.export_segments {
+                    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                    write_cloud_ply(
+                        &dir.join(format!("{:06}_{:06}_{:06}_{k:03}.ply", f.scene_id, f.im_id, obj_id)),
+                        &pts,
+                    )?;
+                }
                 let Ok(r) = register(&model.pac, &pts, &FpfhBackend, &params) else { continue };
                 let tol = (0.02 * model.diameter_m).max(0.002);
                 let v = verify_pose(&df, &model.points, &model.normals, &r.camera_from_model, tol);
