@@ -37,6 +37,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use zerobp_core::camera::Intrinsics;
 use zerobp_core::transform::Rigid3;
 
 use crate::dataset::{CameraParams, FrameRef, GtPose, rigid_from_row_major_mm};
@@ -103,12 +104,7 @@ impl std::str::FromStr for RobiSensor {
 /// The depth camera of a ROBI sensor, from `cam/<Sensor>_DEPTH.yml`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RobiCamera {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
+    pub intrinsics: Intrinsics,
     /// Depth PNG value × `depth_unit` = mm.
     pub depth_unit: f64,
 }
@@ -116,7 +112,7 @@ pub struct RobiCamera {
 impl RobiCamera {
     /// BOP's row-major `cam_K`.
     pub fn cam_k(&self) -> [f64; 9] {
-        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+        self.intrinsics.cam_k()
     }
 }
 
@@ -183,12 +179,14 @@ pub fn parse_cam_yml(path: &Path, text: &str) -> Result<RobiCamera, BopError> {
         }
     };
     Ok(RobiCamera {
-        width: size("width")?,
-        height: size("height")?,
-        fx: positive("fx")?,
-        fy: positive("fy")?,
-        cx: finite("cx")?,
-        cy: finite("cy")?,
+        intrinsics: Intrinsics {
+            width: size("width")?,
+            height: size("height")?,
+            fx: positive("fx")?,
+            fy: positive("fy")?,
+            cx: finite("cx")?,
+            cy: finite("cy")?,
+        },
         depth_unit: positive("depth_unit")?,
     })
 }
@@ -480,7 +478,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         fixture(dir.path());
         let ds = RobiDataset::open(dir.path(), RobiSensor::Ensenso, None).expect("open");
-        assert_eq!(ds.camera().width, 4);
+        assert_eq!(ds.camera().intrinsics.width, 4);
         let ids: Vec<(u32, u32, usize)> = ds.frames().iter().map(|f| (f.scene_id, f.im_id, f.gt.len())).collect();
         assert_eq!(ids, vec![(102, 5, 12), (301, 0, 2), (301, 3, 2)]);
         for f in ds.frames() {
@@ -558,11 +556,14 @@ mod tests {
     fn camera_files() {
         let p = Path::new("cam.yml");
         let c = parse_cam_yml(p, CAM_YML).expect("parse");
-        assert_eq!((c.width, c.height, c.fx, c.cx, c.depth_unit), (4, 3, 1083.097046, 1.5, 0.03125));
+        assert_eq!(
+            (c.intrinsics.width, c.intrinsics.height, c.intrinsics.fx, c.intrinsics.cx, c.depth_unit),
+            (4, 3, 1083.097046, 1.5, 0.03125)
+        );
         // Comments, lists and a FileStorage header are fine.
         let rgb = "%YAML:1.0\nwidth: 1280\nheight: 720\n# read from camera\nfx: 923.8\nfy: 923.8\ncx: 644.3\n\
                    cy: 361.0\ndistortion: [0.0, 0.0]\ndepth_unit: 1 # mm\n";
-        assert_eq!(parse_cam_yml(p, rgb).expect("parse").height, 720);
+        assert_eq!(parse_cam_yml(p, rgb).expect("parse").intrinsics.height, 720);
         let check = |text: &str, needle: &str| {
             let e = parse_cam_yml(p, text).expect_err(needle).to_string();
             assert!(e.contains(needle), "'{e}' lacks '{needle}'");
@@ -585,13 +586,16 @@ mod tests {
             cam.display()
         );
         let ensenso = read_cam_yml(&cam.join("Ensenso_DEPTH.yml")).expect("Ensenso");
-        assert_eq!((ensenso.width, ensenso.height), (1280, 1024));
+        assert_eq!((ensenso.intrinsics.width, ensenso.intrinsics.height), (1280, 1024));
         assert_eq!(
-            (ensenso.fx, ensenso.cx, ensenso.cy, ensenso.depth_unit),
+            (ensenso.intrinsics.fx, ensenso.intrinsics.cx, ensenso.intrinsics.cy, ensenso.depth_unit),
             (1083.097046, 379.326874, 509.437195, 0.03125)
         );
         let realsense = read_cam_yml(&cam.join("RealSense_DEPTH.yml")).expect("RealSense");
-        assert_eq!((realsense.width, realsense.height, realsense.fx), (1280, 720, 905.905579));
+        assert_eq!(
+            (realsense.intrinsics.width, realsense.intrinsics.height, realsense.intrinsics.fx),
+            (1280, 720, 905.905579)
+        );
         // The colour camera file has no depth unit: named, not a panic.
         let e = read_cam_yml(&cam.join("RealSense_RGB.yml")).expect_err("no depth_unit").to_string();
         assert!(e.contains("RealSense_RGB.yml") && e.contains("depth_unit"), "{e}");

@@ -348,17 +348,9 @@ fn gauss_newton_step(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::TriMesh;
+    use crate::mesh::fixtures::bracket;
     use nalgebra::{Isometry3, Translation3, UnitQuaternion};
     use proptest::prelude::*;
-
-    /// An L-bracket with a boss: no rotational symmetry, 8 cm across.
-    fn bracket() -> TriMesh {
-        let p = Point3::new;
-        TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.08, 0.04, 0.006))
-            .merged(&TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.006, 0.04, 0.05)))
-            .merged(&TriMesh::cuboid(p(0.05, 0.01, 0.006), p(0.065, 0.02, 0.02)))
-    }
 
     fn setup() -> (Vec<Point3<f64>>, crate::mesh::SurfaceSamples, f64) {
         let mesh = bracket();

@@ -311,6 +311,20 @@ impl TriMesh {
     }
 }
 
+/// Test shapes shared by the crate's unit tests.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::*;
+
+    /// An L-bracket with a boss: no rotational symmetry, 8 cm across.
+    pub(crate) fn bracket() -> TriMesh {
+        let p = Point3::new;
+        TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.08, 0.04, 0.006))
+            .merged(&TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.006, 0.04, 0.05)))
+            .merged(&TriMesh::cuboid(p(0.05, 0.01, 0.006), p(0.065, 0.02, 0.02)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

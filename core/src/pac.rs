@@ -412,13 +412,7 @@ pub fn register(
 mod tests {
     use super::*;
     use crate::mesh::TriMesh;
-
-    fn bracket() -> TriMesh {
-        let p = Point3::new;
-        TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.08, 0.04, 0.006))
-            .merged(&TriMesh::cuboid(p(0.0, 0.0, 0.0), p(0.006, 0.04, 0.05)))
-            .merged(&TriMesh::cuboid(p(0.05, 0.01, 0.006), p(0.065, 0.02, 0.02)))
-    }
+    use crate::mesh::fixtures::bracket;
 
     /// The camera-facing half of the part at `camera_from_model`: a partial
     /// view as a depth camera sees it.
