@@ -26,8 +26,20 @@ use crate::segment::{recorded_bin, segment_frame};
 #[derive(Debug, Args)]
 pub struct EstimateArgs {
     /// BOP dataset directory (its models/ hold the CAD models).
+    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
+    scene: Option<PathBuf>,
+    /// Single-frame mode: a 16-bit depth PNG (value × depth_scale = mm)…
+    #[arg(long, requires_all = ["intrinsics", "cad"])]
+    depth: Option<PathBuf>,
+    /// …its intrinsics, as BOP's camera.json: {"fx","fy","cx","cy","depth_scale"}…
     #[arg(long)]
-    scene: PathBuf,
+    intrinsics: Option<PathBuf>,
+    /// …and the part's CAD mesh (STL, PLY or OBJ, mm).
+    #[arg(long)]
+    cad: Option<PathBuf>,
+    /// obj_id written to the result CSV in single-frame mode.
+    #[arg(long, default_value_t = 1)]
+    obj_id: u32,
     #[arg(long, default_value = "test")]
     split: String,
     /// Result CSV (BOP format).
@@ -78,8 +90,11 @@ struct Model {
 }
 
 fn load_model(root: &std::path::Path, obj_id: u32, params: &PacParams) -> Result<Model> {
-    let path = model_path(root, obj_id);
-    let mesh = load_mesh(&path, Units::Millimetres)?.mesh;
+    model_from_mesh(&model_path(root, obj_id), params)
+}
+
+fn model_from_mesh(path: &std::path::Path, params: &PacParams) -> Result<Model> {
+    let mesh = load_mesh(path, Units::Millimetres)?.mesh;
     let body =
         prepare_body(&mesh, &PrepareParams::default()).with_context(|| format!("preparing {}", path.display()))?;
     let pac = PacModel::new(&body.samples.points, &body.samples.normals, body.diameter_m, &FpfhBackend, params)
@@ -89,8 +104,100 @@ fn load_model(root: &std::path::Path, obj_id: u32, params: &PacParams) -> Result
     Ok(Model { pac, points, normals, diameter_m: body.diameter_m, symmetries: body.symmetries })
 }
 
+/// Registers the largest segments of a frame to `model`, verifies each pose
+/// against the depth and drops duplicates: (pose, score) and the number of
+/// segments registered.
+fn register_segments(
+    df: &DepthFrame,
+    segs: &[zerobp_core::segment::Segment],
+    model: &Model,
+    params: &PacParams,
+    a: &EstimateArgs,
+    export_prefix: &str,
+) -> Result<(Vec<(Rigid3, f64)>, usize)> {
+    let mut poses = Vec::new();
+    for (k, seg) in segs.iter().take(a.max_instances).enumerate() {
+        let pts: Vec<Point3<f64>> = seg.pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
+        if let Some(dir) = &a.export_segments {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            write_cloud_ply(&dir.join(format!("{export_prefix}_{k:03}.ply")), &pts)?;
+        }
+        let Ok(r) = register(&model.pac, &pts, &FpfhBackend, params) else { continue };
+        let tol = (0.02 * model.diameter_m).max(0.002);
+        let v = verify_pose(df, &model.points, &model.normals, &r.camera_from_model, tol);
+        poses.push((r.camera_from_model, v.score * r.inlier_fraction.sqrt()));
+    }
+    let registered = poses.len();
+    let keep = suppress_duplicates(
+        &poses,
+        0.1 * model.diameter_m,
+        0.5,
+        !model.symmetries.continuous.is_empty(),
+        &model.symmetries.discrete,
+    );
+    Ok((keep.into_iter().map(|k| poses[k]).collect(), registered))
+}
+
+/// Single-frame mode: one depth PNG, its intrinsics, one CAD part.
+fn run_single(a: &EstimateArgs, depth: &std::path::Path) -> Result<()> {
+    let (Some(intr_path), Some(cad)) = (&a.intrinsics, &a.cad) else {
+        anyhow::bail!("--depth needs --intrinsics FILE and --cad MESH");
+    };
+    let text = std::fs::read_to_string(intr_path)
+        .with_context(|| format!("cannot read intrinsics {}", intr_path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", intr_path.display()))?;
+    let num = |key: &str| {
+        v[key].as_f64().with_context(|| {
+            format!(
+                "{} has no numeric \"{key}\" (expected BOP camera.json: fx, fy, cx, cy, depth_scale)",
+                intr_path.display()
+            )
+        })
+    };
+    let (fx, fy, cx, cy, scale) = (num("fx")?, num("fy")?, num("cx")?, num("cy")?, num("depth_scale")?);
+    let img = image::open(depth).with_context(|| format!("cannot read depth image {}", depth.display()))?;
+    let image::DynamicImage::ImageLuma16(buf) = img else {
+        anyhow::bail!(
+            "{} is not a 16-bit grayscale PNG: depth must be 16-bit (value × depth_scale = mm)",
+            depth.display()
+        );
+    };
+    let (w, h) = buf.dimensions();
+    let k = zerobp_core::camera::Intrinsics::try_new(w, h, fx, fy, cx, cy)
+        .with_context(|| format!("intrinsics in {}", intr_path.display()))?;
+    let mm: Vec<f32> = buf.as_raw().iter().map(|&d| d as f32 * scale as f32).collect();
+    let df = DepthFrame::from_mm(k, &mm).with_context(|| format!("depth {}", depth.display()))?;
+    let params = PacParams { position_aware: !a.no_position_aware, ..PacParams::default() };
+    let model = model_from_mesh(cad, &params)?;
+    let t = Instant::now();
+    let what = depth.display().to_string();
+    let (df, _, segs) =
+        crate::segment::segment_loaded(df, &BinPrior::Detect, Some(model.diameter_m), SegmentParams::default(), &what)?;
+    let (poses, _) = register_segments(&df, &segs, &model, &params, a, "000000_000000_000001")?;
+    let dt = t.elapsed().as_secs_f64();
+    let results: Vec<PoseEstimate> =
+        poses.iter().map(|(p, s)| PoseEstimate::from_camera_from_model(0, 0, a.obj_id, *s, p, dt)).collect();
+    write_results_csv(&a.out, &results)?;
+    if let Some(dir) = &a.overlay_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let models = BTreeMap::from([(a.obj_id, model)]);
+        let est: Vec<(u32, Rigid3, f64)> = poses.iter().map(|(p, s)| (a.obj_id, *p, *s)).collect();
+        let path = dir.join("000000_000000.png");
+        overlay(&df, &est, &models).save(&path).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    eprintln!("{} poses from {} segments in {dt:.2} s, written to {}", results.len(), segs.len(), a.out.display());
+    Ok(())
+}
+
 pub fn run(a: &EstimateArgs) -> Result<()> {
-    let ds = Dataset::open(&a.scene, &a.split)?;
+    if let Some(depth) = &a.depth {
+        return run_single(a, depth);
+    }
+    let Some(root) = &a.scene else {
+        anyhow::bail!("give --scene DATASET or --depth PNG --intrinsics FILE --cad MESH")
+    };
+    let ds = Dataset::open(root, &a.split)?;
     let params = PacParams { position_aware: !a.no_position_aware, ..PacParams::default() };
     let frames: Vec<&FrameRef> = ds
         .frames()
@@ -108,14 +215,11 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
         obj_ids.dedup();
         for &id in &obj_ids {
             if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(id) {
-                slot.insert(load_model(&a.scene, id, &params)?);
+                slot.insert(load_model(root, id, &params)?);
             }
         }
-        let prior = if a.calibrated_bin {
-            BinPrior::Calibrated(recorded_bin(&a.scene, &a.split, f)?)
-        } else {
-            BinPrior::Detect
-        };
+        let prior =
+            if a.calibrated_bin { BinPrior::Calibrated(recorded_bin(root, &a.split, f)?) } else { BinPrior::Detect };
         let t = Instant::now();
         let mut frame_estimates: Vec<(u32, Rigid3, f64)> = Vec::new();
         let mut depth_for_overlay: Option<DepthFrame> = None;
@@ -129,32 +233,10 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
                     continue;
                 }
             };
-            let mut poses = Vec::new();
-            for (k, seg) in segs.iter().take(a.max_instances).enumerate() {
-                let pts: Vec<Point3<f64>> = seg.pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
-                if let Some(dir) = &a.export_segments {
-                    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-                    write_cloud_ply(
-                        &dir.join(format!("{:06}_{:06}_{:06}_{k:03}.ply", f.scene_id, f.im_id, obj_id)),
-                        &pts,
-                    )?;
-                }
-                let Ok(r) = register(&model.pac, &pts, &FpfhBackend, &params) else { continue };
-                let tol = (0.02 * model.diameter_m).max(0.002);
-                let v = verify_pose(&df, &model.points, &model.normals, &r.camera_from_model, tol);
-                poses.push((r.camera_from_model, v.score * r.inlier_fraction.sqrt()));
-                instances += 1;
-            }
-            let keep = suppress_duplicates(
-                &poses,
-                0.1 * model.diameter_m,
-                0.5,
-                !model.symmetries.continuous.is_empty(),
-                &model.symmetries.discrete,
-            );
-            for k in keep {
-                frame_estimates.push((obj_id, poses[k].0, poses[k].1));
-            }
+            let prefix = format!("{:06}_{:06}_{:06}", f.scene_id, f.im_id, obj_id);
+            let (poses, registered) = register_segments(&df, &segs, model, &params, a, &prefix)?;
+            instances += registered;
+            frame_estimates.extend(poses.into_iter().map(|(p, s)| (obj_id, p, s)));
             depth_for_overlay.get_or_insert(df);
         }
         let dt = t.elapsed().as_secs_f64();

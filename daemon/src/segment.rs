@@ -116,17 +116,28 @@ pub fn segment_frame(
     frame: &FrameRef,
     prior: &BinPrior,
     diameter_m: Option<f64>,
-    mut params: SegmentParams,
+    params: SegmentParams,
 ) -> Result<(DepthFrame, zerobp_core::bin::BinDetection, Vec<Segment>)> {
     let depth = ds.read_depth_mm(frame)?;
     let k = frame_intrinsics(frame, depth.width, depth.height)?;
-    let df = DepthFrame::from_mm(k, &depth.depth_mm)
-        .with_context(|| format!("depth of scene {} image {}", frame.scene_id, frame.im_id))?;
-    let det = localize_bin(&df, prior, &BinParams::default())
-        .with_context(|| format!("bin of scene {} image {}", frame.scene_id, frame.im_id))?;
+    let what = format!("scene {} image {}", frame.scene_id, frame.im_id);
+    let df = DepthFrame::from_mm(k, &depth.depth_mm).with_context(|| format!("depth of {what}"))?;
+    segment_loaded(df, prior, diameter_m, params, &what)
+}
+
+/// Bin localisation and segmentation of a loaded frame; `what` names the
+/// frame in errors.
+pub fn segment_loaded(
+    df: DepthFrame,
+    prior: &BinPrior,
+    diameter_m: Option<f64>,
+    mut params: SegmentParams,
+    what: &str,
+) -> Result<(DepthFrame, zerobp_core::bin::BinDetection, Vec<Segment>)> {
+    let det = localize_bin(&df, prior, &BinParams::default()).with_context(|| format!("bin of {what}"))?;
     if let Some(d) = diameter_m {
         let z = det.bin.camera_from_bin.translation.vector.norm().max(0.1);
-        let side_px = d * k.fx / z;
+        let side_px = d * df.intrinsics.fx / z;
         params.min_pixels = params.min_pixels.max((0.02 * side_px * side_px) as usize);
     }
     let segs = segment_depth(&df, &det.roi, &params);

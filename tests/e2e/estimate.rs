@@ -50,4 +50,54 @@ fn estimate_writes_results_that_eval_reads() {
     let o = run(&["eval", "--dataset", ds.to_str().expect("utf8"), "--results", csv.to_str().expect("utf8")]);
     assert!(o.status.success(), "{:?}", text(&o));
     assert!(text(&o).0.contains("pick precision"), "{:?}", text(&o));
+
+    // Single-frame mode on the same image: a depth PNG, camera.json and the mesh.
+    let depth = ds.join("test/000001/depth/000000.png");
+    let intr = ds.join("camera.json");
+    let cad = ds.join("models/obj_000001.ply");
+    let single = dir.path().join("single.csv");
+    let o = run(&[
+        "estimate",
+        "--depth",
+        depth.to_str().expect("utf8"),
+        "--intrinsics",
+        intr.to_str().expect("utf8"),
+        "--cad",
+        cad.to_str().expect("utf8"),
+        "--out",
+        single.to_str().expect("utf8"),
+        "--overlay-dir",
+        dir.path().join("one").to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let rows = zerobp_bop::results::read_results_csv(&single).expect("valid CSV");
+    assert!(!rows.is_empty() && rows.iter().all(|r| r.obj_id == 1 && r.scene_id == 0));
+    // An 8-bit image is not depth; a missing intrinsics file is named.
+    let mask = ds.join("test/000001/mask_visib/000000_000000.png");
+    let o = run(&[
+        "estimate",
+        "--depth",
+        mask.to_str().expect("utf8"),
+        "--intrinsics",
+        intr.to_str().expect("utf8"),
+        "--cad",
+        cad.to_str().expect("utf8"),
+        "--out",
+        single.to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success() && text(&o).1.contains("16-bit"), "{:?}", text(&o));
+    let o = run(&[
+        "estimate",
+        "--depth",
+        depth.to_str().expect("utf8"),
+        "--intrinsics",
+        "/nonexistent/camera.json",
+        "--cad",
+        cad.to_str().expect("utf8"),
+        "--out",
+        single.to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success() && text(&o).1.contains("/nonexistent/camera.json"), "{:?}", text(&o));
+    let o = run(&["estimate", "--depth", depth.to_str().expect("utf8"), "--out", single.to_str().expect("utf8")]);
+    assert!(!o.status.success(), "--intrinsics and --cad are required with --depth");
 }
