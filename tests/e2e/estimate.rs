@@ -100,4 +100,36 @@ fn estimate_writes_results_that_eval_reads() {
     assert!(!o.status.success() && text(&o).1.contains("/nonexistent/camera.json"), "{:?}", text(&o));
     let o = run(&["estimate", "--depth", depth.to_str().expect("utf8"), "--out", single.to_str().expect("utf8")]);
     assert!(!o.status.success(), "--intrinsics and --cad are required with --depth");
+
+    // An all-zero frame (camera covered) and depth in the wrong unit are
+    // named, never a panic and never a pose.
+    let zeros = dir.path().join("zeros.png");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(64, 48).save(&zeros).expect("write png");
+    let o = run(&[
+        "estimate",
+        "--depth",
+        zeros.to_str().expect("utf8"),
+        "--intrinsics",
+        intr.to_str().expect("utf8"),
+        "--cad",
+        cad.to_str().expect("utf8"),
+        "--out",
+        single.to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success() && text(&o).1.contains("empty"), "{:?}", text(&o));
+    let wrong_unit = dir.path().join("camera_m.json");
+    std::fs::write(&wrong_unit, r#"{"fx": 420, "fy": 420, "cx": 240, "cy": 192, "depth_scale": 100.0}"#)
+        .expect("write");
+    let o = run(&[
+        "estimate",
+        "--depth",
+        depth.to_str().expect("utf8"),
+        "--intrinsics",
+        wrong_unit.to_str().expect("utf8"),
+        "--cad",
+        cad.to_str().expect("utf8"),
+        "--out",
+        single.to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success() && text(&o).1.contains("wrong unit"), "{:?}", text(&o));
 }
