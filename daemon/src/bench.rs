@@ -6,7 +6,7 @@
 //! numbers in BENCHMARKS.md compare.
 
 use std::hint::black_box;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -119,30 +119,14 @@ fn voxel_by_sort(points: &[Point3<f64>], voxel: f64) -> usize {
     out.len()
 }
 
-fn shared_parts(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut parts = Vec::new();
-    for sub in ["itodd", "sileane"] {
-        let d = dir.join(sub);
-        let rd = std::fs::read_dir(&d).with_context(|| {
-            format!("cannot read the shared parts in {} (pass --parts DIR with itodd/ and sileane/)", d.display())
-        })?;
-        let mut v: Vec<PathBuf> =
-            rd.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "stl")).collect();
-        v.sort();
-        parts.extend(v);
-    }
-    Ok(parts)
-}
-
 pub fn run(args: &BenchArgs) -> Result<()> {
     let reps = if args.quick { 5 } else { 25 };
     let mut rows = Vec::new();
     let mut rng = SplitMix64::new(11);
 
     // The reference part for the cloud rows: the first shared part, or a box.
-    let parts_dir =
-        args.parts.clone().unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts"));
-    let parts = shared_parts(&parts_dir)?;
+    let parts_dir = args.parts.clone().unwrap_or_else(crate::default_parts_dir);
+    let parts = crate::shared_parts(&parts_dir).context("pass --parts DIR with the shared parts")?;
     let reference_mesh = match parts.first() {
         Some(p) => zerobp_cad::load::load_mesh(p, Units::Millimetres)?.mesh,
         None => TriMesh::cuboid(Point3::origin(), Point3::new(0.08, 0.05, 0.02)),

@@ -21,7 +21,7 @@ use zerobp_core::symmetry::Symmetries;
 use zerobp_core::transform::Rigid3;
 use zerobp_core::verify::{suppress_duplicates, verify_pose};
 
-use crate::segment::{recorded_bin, segment_frame};
+use crate::segment::{depth_gray, load_frame, recorded_bin, segment_loaded};
 
 #[derive(Debug, Args)]
 pub struct EstimateArgs {
@@ -172,8 +172,7 @@ fn run_single(a: &EstimateArgs, depth: &std::path::Path) -> Result<()> {
     let model = model_from_mesh(cad, &params)?;
     let t = Instant::now();
     let what = depth.display().to_string();
-    let (df, _, segs) =
-        crate::segment::segment_loaded(df, &BinPrior::Detect, Some(model.diameter_m), SegmentParams::default(), &what)?;
+    let (df, _, segs) = segment_loaded(df, &BinPrior::Detect, Some(model.diameter_m), SegmentParams::default(), &what)?;
     let (poses, _) = register_segments(&df, &segs, &model, &params, a, "000000_000000_000001")?;
     let dt = t.elapsed().as_secs_f64();
     let results: Vec<PoseEstimate> =
@@ -223,10 +222,17 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
         let t = Instant::now();
         let mut frame_estimates: Vec<(u32, Rigid3, f64)> = Vec::new();
         let mut depth_for_overlay: Option<DepthFrame> = None;
+        let frame_depth = load_frame(&ds, f);
         for &obj_id in &obj_ids {
             let model = &models[&obj_id];
-            let (df, _det, segs) = match segment_frame(&ds, f, &prior, Some(model.diameter_m), SegmentParams::default())
-            {
+            // Decoded once per frame; each part only re-runs bin and segmentation.
+            let loaded = match &frame_depth {
+                Ok((df, what)) => {
+                    segment_loaded(df.clone(), &prior, Some(model.diameter_m), SegmentParams::default(), what)
+                }
+                Err(e) => Err(anyhow::anyhow!("{e:#}")),
+            };
+            let (df, _det, segs) = match loaded {
                 Ok(r) => r,
                 Err(e) => {
                     eprintln!("[{}/{}] scene {} image {}: NoPick: {e:#}", n + 1, frames.len(), f.scene_id, f.im_id);
@@ -278,14 +284,7 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
 /// green (score 1).
 fn overlay(df: &DepthFrame, estimates: &[(u32, Rigid3, f64)], models: &BTreeMap<u32, Model>) -> image::RgbImage {
     let (w, h) = (df.width(), df.height());
-    let valid: Vec<f32> = df.depth_m().iter().copied().filter(|&z| z > 0.0).collect();
-    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
-    let hi = valid.iter().copied().fold(0.0, f32::max);
-    let mut img = image::RgbImage::from_fn(w, h, |u, v| {
-        let z = df.depth_at((v * w + u) as usize);
-        let g = if z > 0.0 { (220.0 - 180.0 * (z - lo) / (hi - lo).max(1e-6)) as u8 } else { 0 };
-        image::Rgb([g, g, g])
-    });
+    let mut img = depth_gray(df, None);
     for (obj_id, pose, score) in estimates {
         let Some(m) = models.get(obj_id) else { continue };
         let c = image::Rgb([(255.0 * (1.0 - score)) as u8, (255.0 * score) as u8, 40]);

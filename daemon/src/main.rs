@@ -78,6 +78,36 @@ pub fn resolve_store(explicit: Option<PathBuf>) -> PathBuf {
     PathBuf::from("zerobp-models")
 }
 
+/// Where the shared development parts are in a checkout:
+/// `../shared/data/parts` beside the repository.
+pub fn default_parts_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts")
+}
+
+/// The shared development parts under `dir`, sorted: ITODD then Siléane.
+pub fn shared_parts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
+    use anyhow::Context;
+    let mut parts = Vec::new();
+    for sub in ["itodd", "sileane"] {
+        let d = dir.join(sub);
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&d)
+            .with_context(|| {
+                format!(
+                    "cannot read the shared parts in {} (expected itodd/ and sileane/ under {})",
+                    d.display(),
+                    dir.display()
+                )
+            })?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|e| e == "stl"))
+            .collect();
+        v.sort();
+        parts.extend(v);
+    }
+    Ok(parts)
+}
+
 fn init_logging(filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .or_else(|_| tracing_subscriber::EnvFilter::try_new(filter))

@@ -59,19 +59,26 @@ fn colour(k: usize) -> [u8; 3] {
     [(r * 230.0) as u8 + 25, (g * 230.0) as u8 + 25, (b * 230.0) as u8 + 25]
 }
 
-/// Depth as gray (near = bright), segments coloured, outside the ROI dark.
-pub fn segment_overlay(df: &DepthFrame, roi: &[bool], segs: &[Segment]) -> image::RgbImage {
+/// Depth as gray (near = bright, missing = black), the background of every
+/// overlay; pixels where `dim` is false are darkened.
+pub fn depth_gray(df: &DepthFrame, dim: Option<&[bool]>) -> image::RgbImage {
     let (w, h) = (df.width(), df.height());
-    let valid: Vec<f32> = df.depth_m().iter().copied().filter(|&z| z > 0.0).collect();
-    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
-    let hi = valid.iter().copied().fold(0.0, f32::max);
+    let valid = df.depth_m().iter().copied().filter(|&z| z > 0.0);
+    let (lo, hi) = valid.fold((f32::INFINITY, 0.0f32), |(lo, hi), z| (lo.min(z), hi.max(z)));
     let mut img = image::RgbImage::new(w, h);
     for (i, px) in img.pixels_mut().enumerate() {
         let z = df.depth_at(i);
         let g = if z > 0.0 { (230.0 - 200.0 * (z - lo) / (hi - lo).max(1e-6)) as u8 } else { 0 };
-        let g = if roi[i] { g } else { g / 3 };
+        let g = if dim.is_none_or(|keep| keep[i]) { g } else { g / 3 };
         *px = image::Rgb([g, g, g]);
     }
+    img
+}
+
+/// Depth as gray, segments coloured, outside the ROI dark.
+pub fn segment_overlay(df: &DepthFrame, roi: &[bool], segs: &[Segment]) -> image::RgbImage {
+    let w = df.width();
+    let mut img = depth_gray(df, Some(roi));
     for (k, s) in segs.iter().enumerate() {
         let c = colour(k);
         for &i in &s.pixels {
@@ -118,11 +125,17 @@ pub fn segment_frame(
     diameter_m: Option<f64>,
     params: SegmentParams,
 ) -> Result<(DepthFrame, zerobp_core::bin::BinDetection, Vec<Segment>)> {
+    let (df, what) = load_frame(ds, frame)?;
+    segment_loaded(df, prior, diameter_m, params, &what)
+}
+
+/// The validated depth frame of a BOP frame, and its name for messages.
+pub fn load_frame(ds: &Dataset, frame: &FrameRef) -> Result<(DepthFrame, String)> {
     let depth = ds.read_depth_mm(frame)?;
     let k = frame_intrinsics(frame, depth.width, depth.height)?;
     let what = format!("scene {} image {}", frame.scene_id, frame.im_id);
     let df = DepthFrame::from_mm(k, &depth.depth_mm).with_context(|| format!("depth of {what}"))?;
-    segment_loaded(df, prior, diameter_m, params, &what)
+    Ok((df, what))
 }
 
 /// Bin localisation and segmentation of a loaded frame; `what` names the

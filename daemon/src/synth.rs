@@ -109,24 +109,6 @@ fn parse_count(s: &str) -> Result<(usize, usize)> {
     Ok((a, b))
 }
 
-/// The shared development parts, sorted: ITODD then Siléane.
-pub fn shared_parts() -> Result<Vec<PathBuf>> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts");
-    let mut all = Vec::new();
-    for sub in ["itodd", "sileane"] {
-        let dir = root.join(sub);
-        let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
-            .with_context(|| format!("the dev suite needs the shared parts at {}", dir.display()))?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|e| e == "stl"))
-            .collect();
-        v.sort();
-        all.extend(v);
-    }
-    Ok(all)
-}
-
 struct Part {
     name: String,
     mesh: TriMesh,
@@ -147,7 +129,7 @@ struct SynthRecord<'a> {
 pub fn run(a: &SynthArgs) -> Result<()> {
     let (mut parts_in, mut images, mut count, mut seed) = (a.parts.clone(), a.images, parse_count(&a.count)?, a.seed);
     if let Some(Suite::Dev) = a.suite {
-        parts_in = shared_parts()?;
+        parts_in = crate::shared_parts(&crate::default_parts_dir()).context("the dev suite needs the shared parts")?;
         images = 4;
         count = (8, 16);
         seed = 2026;

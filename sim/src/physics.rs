@@ -131,7 +131,8 @@ pub struct Pile {
     pub escaped: usize,
 }
 
-fn to_pose(r: &Rigid3) -> Pose {
+/// `Rigid3` (f64) as rapier/parry's f32 `Pose`.
+pub(crate) fn to_pose(r: &Rigid3) -> Pose {
     let q = r.rotation.coords;
     let t = r.translation.vector;
     Pose::from_parts(

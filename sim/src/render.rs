@@ -18,7 +18,7 @@ use zerobp_calibration::Intrinsics;
 use zerobp_core::mesh::TriMesh;
 use zerobp_core::transform::Rigid3;
 
-use crate::physics::BinSpec;
+use crate::physics::{BinSpec, to_pose};
 
 /// Pixel owner: no surface.
 pub const ID_NONE: u32 = u32::MAX;
@@ -95,15 +95,6 @@ struct Placed<'a> {
     rect: [u32; 4],
 }
 
-fn pose32(r: &Rigid3) -> rapier3d::prelude::Pose {
-    let q = r.rotation.coords;
-    let t = r.translation.vector;
-    rapier3d::prelude::Pose::from_parts(
-        Vector::new(t.x as f32, t.y as f32, t.z as f32),
-        rapier3d::prelude::Rotation::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32).normalize(),
-    )
-}
-
 /// Projected pixel rectangle of points in the camera frame (None if behind).
 fn rect_of(points_in_camera: impl Iterator<Item = Point3<f64>>, k: &Intrinsics) -> Option<[u32; 4]> {
     let (mut u0, mut v0, mut u1, mut v1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
@@ -140,7 +131,7 @@ pub fn render(
         if let Some(rect) = rect_of(mesh.corners.iter().map(|c| camera_from_model * c), &k) {
             objects.push(Placed {
                 object: Object::Part { mesh, instance: i as u32 },
-                model_from_camera: pose32(&camera_from_model.inverse()),
+                model_from_camera: to_pose(&camera_from_model.inverse()),
                 rect,
             });
         }
@@ -173,7 +164,7 @@ pub fn render(
                 object: Object::Box {
                     cuboid: Cuboid::new(Vector::new(half[0] as f32, half[1] as f32, half[2] as f32)),
                 },
-                model_from_camera: pose32(&camera_from_box.inverse()),
+                model_from_camera: to_pose(&camera_from_box.inverse()),
                 rect,
             });
         }

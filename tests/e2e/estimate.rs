@@ -72,31 +72,15 @@ fn estimate_writes_results_that_eval_reads() {
     assert!(o.status.success(), "{:?}", text(&o));
     let rows = zerobp_bop::results::read_results_csv(&single).expect("valid CSV");
     assert!(!rows.is_empty() && rows.iter().all(|r| r.obj_id == 1 && r.scene_id == 0));
+    let single_frame = |depth: &str, intrinsics: &str| {
+        let (cad, out) = (cad.to_str().expect("utf8"), single.to_str().expect("utf8"));
+        run(&["estimate", "--depth", depth, "--intrinsics", intrinsics, "--cad", cad, "--out", out])
+    };
     // An 8-bit image is not depth; a missing intrinsics file is named.
     let mask = ds.join("test/000001/mask_visib/000000_000000.png");
-    let o = run(&[
-        "estimate",
-        "--depth",
-        mask.to_str().expect("utf8"),
-        "--intrinsics",
-        intr.to_str().expect("utf8"),
-        "--cad",
-        cad.to_str().expect("utf8"),
-        "--out",
-        single.to_str().expect("utf8"),
-    ]);
+    let o = single_frame(mask.to_str().expect("utf8"), intr.to_str().expect("utf8"));
     assert!(!o.status.success() && text(&o).1.contains("16-bit"), "{:?}", text(&o));
-    let o = run(&[
-        "estimate",
-        "--depth",
-        depth.to_str().expect("utf8"),
-        "--intrinsics",
-        "/nonexistent/camera.json",
-        "--cad",
-        cad.to_str().expect("utf8"),
-        "--out",
-        single.to_str().expect("utf8"),
-    ]);
+    let o = single_frame(depth.to_str().expect("utf8"), "/nonexistent/camera.json");
     assert!(!o.status.success() && text(&o).1.contains("/nonexistent/camera.json"), "{:?}", text(&o));
     let o = run(&["estimate", "--depth", depth.to_str().expect("utf8"), "--out", single.to_str().expect("utf8")]);
     assert!(!o.status.success(), "--intrinsics and --cad are required with --depth");
@@ -105,31 +89,11 @@ fn estimate_writes_results_that_eval_reads() {
     // named, never a panic and never a pose.
     let zeros = dir.path().join("zeros.png");
     image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(64, 48).save(&zeros).expect("write png");
-    let o = run(&[
-        "estimate",
-        "--depth",
-        zeros.to_str().expect("utf8"),
-        "--intrinsics",
-        intr.to_str().expect("utf8"),
-        "--cad",
-        cad.to_str().expect("utf8"),
-        "--out",
-        single.to_str().expect("utf8"),
-    ]);
+    let o = single_frame(zeros.to_str().expect("utf8"), intr.to_str().expect("utf8"));
     assert!(!o.status.success() && text(&o).1.contains("empty"), "{:?}", text(&o));
     let wrong_unit = dir.path().join("camera_m.json");
     std::fs::write(&wrong_unit, r#"{"fx": 420, "fy": 420, "cx": 240, "cy": 192, "depth_scale": 100.0}"#)
         .expect("write");
-    let o = run(&[
-        "estimate",
-        "--depth",
-        depth.to_str().expect("utf8"),
-        "--intrinsics",
-        wrong_unit.to_str().expect("utf8"),
-        "--cad",
-        cad.to_str().expect("utf8"),
-        "--out",
-        single.to_str().expect("utf8"),
-    ]);
+    let o = single_frame(depth.to_str().expect("utf8"), wrong_unit.to_str().expect("utf8"));
     assert!(!o.status.success() && text(&o).1.contains("wrong unit"), "{:?}", text(&o));
 }
