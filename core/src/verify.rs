@@ -34,11 +34,28 @@ pub fn verify_pose(
     camera_from_model: &Rigid3,
     tolerance_m: f64,
 ) -> Verification {
+    verify_pose_facing(frame, model_points, model_normals, camera_from_model, tolerance_m, 0.0)
+}
+
+/// [`verify_pose`] counting only the model points that face the camera
+/// within acos(`min_facing_cos`) of the viewing ray. Surface seen nearly
+/// edge-on packs many points into few pixels whose depth changes by more
+/// than a tight tolerance from one pixel to the next; leaving it out keeps a
+/// fine check about the surface the camera actually resolves.
+pub fn verify_pose_facing(
+    frame: &DepthFrame,
+    model_points: &[Point3<f64>],
+    model_normals: &[Vector3<f64>],
+    camera_from_model: &Rigid3,
+    tolerance_m: f64,
+    min_facing_cos: f64,
+) -> Verification {
     let k = &frame.intrinsics;
     let (mut visible, mut agree, mut violations) = (0usize, 0usize, 0usize);
     for (p, n) in model_points.iter().zip(model_normals) {
         let pc = camera_from_model * p;
-        if (camera_from_model.rotation * n).dot(&pc.coords) >= 0.0 {
+        let facing = -(camera_from_model.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
+        if facing <= min_facing_cos.max(0.0) {
             continue;
         }
         let Some(px) = k.project(&pc) else { continue };

@@ -17,7 +17,7 @@ use zerobp_core::pac::PacParams;
 use zerobp_core::segment::SegmentParams;
 use zerobp_core::transform::Rigid3;
 
-use crate::pipeline::{Backend, PartModel, register_segments};
+use crate::pipeline::{Backend, PartModel, RegisterParams, register_segments};
 use crate::segment::{load_frame, recorded_bin, segment_loaded};
 
 #[derive(Debug, Args)]
@@ -51,9 +51,23 @@ pub struct EstimateArgs {
     /// Register at most this many segments per frame (largest first).
     #[arg(long, default_value_t = 12)]
     max_instances: usize,
+    /// Second-pass registrations per frame: segments merged with the
+    /// fragments a first-pass pose explains, and what a pose leaves of its
+    /// segment (0 = first pass only).
+    #[arg(long, default_value_t = 6)]
+    max_second_pass: usize,
+    /// Registration threads (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Only the first N frames.
     #[arg(long)]
     limit: Option<usize>,
+    /// Diagnostic: register the ground-truth visible masks (instances at
+    /// least 10 % visible) instead of the segments, to measure the
+    /// registration alone, without segmentation errors. Never a result to
+    /// quote as the pipeline's.
+    #[arg(long)]
+    oracle_segments: bool,
     /// Only these scenes (comma-separated ids).
     #[arg(long, value_delimiter = ',')]
     scenes: Vec<u32>,
@@ -129,7 +143,11 @@ fn register_exporting(
         }
         Ok(())
     };
-    let (c, n) = register_segments(df, segs, model, params, a.max_instances, &|| false, &mut export)?;
+    let mut rp = RegisterParams { max_second_pass: a.max_second_pass, ..RegisterParams::new(a.max_instances) };
+    if let Some(t) = a.threads {
+        rp.threads = t.max(1);
+    }
+    let (c, n) = register_segments(df, segs, model, params, &rp, &|| false, &mut export)?;
     Ok((c.into_iter().map(|c| (c.camera_from_model, c.score)).collect(), n))
 }
 
@@ -211,6 +229,7 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
                     continue;
                 }
             };
+            let segs = if a.oracle_segments { oracle_segments(&ds, f, obj_id, &df)? } else { segs };
             let prefix = format!("{:06}_{:06}_{:06}", f.scene_id, f.im_id, obj_id);
             let (poses, registered) = register_exporting(&df, &segs, model, &params, a, &prefix)?;
             instances += registered;
@@ -250,6 +269,46 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
         total_s / instances.max(1) as f64 * 1e3
     );
     Ok(())
+}
+
+/// The frame's ground-truth visible masks of `obj_id` as segments, largest
+/// first (`--oracle-segments`).
+fn oracle_segments(
+    ds: &Dataset,
+    f: &FrameRef,
+    obj_id: u32,
+    df: &DepthFrame,
+) -> Result<Vec<zerobp_core::segment::Segment>> {
+    let w = df.width();
+    let mut out = Vec::new();
+    for (k, g) in f.gt.iter().enumerate() {
+        let visib = f.gt_info.get(k).map_or(1.0, |i| i.visib_fract);
+        if g.obj_id != obj_id || visib < 0.1 {
+            continue;
+        }
+        let m = ds.read_mask(&f.mask_visib_paths[k])?;
+        let pixels: Vec<u32> = m
+            .pixels
+            .iter()
+            .enumerate()
+            .filter(|&(i, p)| *p != 0 && df.point_at(i).is_some())
+            .map(|(i, _)| i as u32)
+            .collect();
+        if pixels.len() < 50 {
+            continue;
+        }
+        let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+        let mut z = 0.0;
+        for &i in &pixels {
+            let (u, v) = (i % w, i / w);
+            (u0, v0, u1, v1) = (u0.min(u), v0.min(v), u1.max(u), v1.max(v));
+            z += df.depth_at(i as usize) as f64;
+        }
+        let mean_depth_m = z / pixels.len() as f64;
+        out.push(zerobp_core::segment::Segment { bbox: [u0, v0, u1 - u0 + 1, v1 - v0 + 1], mean_depth_m, pixels });
+    }
+    out.sort_by_key(|s| std::cmp::Reverse(s.pixels.len()));
+    Ok(out)
 }
 
 fn overlay(df: &DepthFrame, estimates: &[(u32, Rigid3, f64)], models: &BTreeMap<u32, PartModel>) -> image::RgbImage {

@@ -133,7 +133,7 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
             ),
         }
     }
-    est.max_instances = cfg.cycle.max_instances;
+    est.register = crate::pipeline::RegisterParams::new(cfg.cycle.max_instances);
     est.overlay_dir = cfg.output.overlay_dir.clone();
     est.pick = crate::worker::PickSettings {
         gripper: cfg.pick.gripper.clone(),

@@ -27,14 +27,14 @@ use zerobp_protocol::{FaultCode, NoPickReason, PoseMm};
 
 use crate::camera::{Camera, Capture};
 use crate::cycle::{Outcome, WorkerReport};
-use crate::pipeline::{PartModel, register_segments, segment_frame};
+use crate::pipeline::{PartModel, RegisterParams, register_segments, segment_frame};
 
 /// Estimates the pick for one captured frame.
 pub trait Estimator: Send {
     /// Loads what `part_id` needs ahead of the first trigger; an error is
     /// reported at startup and again as `Fault(Model)` on each trigger.
     fn preload(&mut self, part_id: u16) -> Result<()>;
-    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &dyn Fn() -> bool) -> Outcome;
+    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome;
     /// The slow half of a reload — re-reading the installed parts and
     /// loading new models — as a job for another thread, so cycles go on
     /// meanwhile.
@@ -121,7 +121,8 @@ pub struct PacEstimator {
     pub params: PacParams,
     pub base: BaseFrame,
     pub calibrated_bin: bool,
-    pub max_instances: usize,
+    /// Segments registered per cycle, threads.
+    pub register: RegisterParams,
     pub overlay_dir: Option<PathBuf>,
     pub pick: PickSettings,
     /// The learned network, when configured and loadable (else FPFH).
@@ -150,7 +151,7 @@ impl PacEstimator {
             params: PacParams::default(),
             base,
             calibrated_bin: false,
-            max_instances: 8,
+            register: RegisterParams::new(8),
             overlay_dir: None,
             pick: PickSettings::default(),
             graphs: None,
@@ -371,7 +372,7 @@ impl Estimator for PacEstimator {
         report
     }
 
-    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &dyn Fn() -> bool) -> Outcome {
+    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome {
         self.cycles += 1;
         let loaded = match self.model(part_id) {
             Ok(m) => m,
@@ -414,7 +415,7 @@ impl Estimator for PacEstimator {
         }
         let t_segment = t0.elapsed();
         let registered =
-            register_segments(df, &segs, model, &self.params, self.max_instances, should_stop, &mut |_, _| Ok(()));
+            register_segments(df, &segs, model, &self.params, &self.register, should_stop, &mut |_, _| Ok(()));
         let (mut cands, _) = match registered {
             Ok(r) => r,
             Err(e) => return Outcome::Fault { code: FaultCode::Model, text: format!("{e:#}") },
