@@ -379,7 +379,14 @@ pub fn register(
         let inv = camera_from_centred.inverse();
         scene.points.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
     };
-    let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, count(h, thr))).collect();
+    // Ranking the hypotheses needs no more than a few hundred probes.
+    let stride = (scene.points.len() / 400).max(1);
+    let probe: Vec<Point3<f64>> = scene.points.iter().step_by(stride).copied().collect();
+    let rank = |camera_from_centred: &Rigid3| {
+        let inv = camera_from_centred.inverse();
+        probe.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
+    };
+    let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, rank(h))).collect();
     if scored.is_empty() {
         return Err(PacError::NoHypothesis);
     }

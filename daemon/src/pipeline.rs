@@ -403,6 +403,16 @@ pub fn register_segments(
     let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first, threads, should_stop, &reg);
     let mut registrations = poses.iter().filter(|p| p.is_some()).count();
 
+    let centroids: Vec<Vector3<f64>> = first
+        .iter()
+        .map(|px| {
+            let (sum, n) = px
+                .iter()
+                .filter_map(|&i| df.point_at(i as usize))
+                .fold((Vector3::zeros(), 0usize), |(s, n), p| (s + p.coords, n + 1));
+            sum / n.max(1) as f64
+        })
+        .collect();
     // Second pass: merges and remainders, from believable poses only.
     let believable = 0.3;
     let tol = 0.05 * model.diameter_m;
@@ -420,7 +430,12 @@ pub fn register_segments(
             if j == i || fragment_of[j].is_some() || poses[j].is_some_and(|p| p.1 >= score) {
                 continue;
             }
-            let e = explained(df, first[j], &model.tree, &pose, tol);
+            // Only segments within reach of the part, probed sparsely.
+            if (centroids[j] - pose.translation.vector).norm() > model.diameter_m {
+                continue;
+            }
+            let probe: Vec<u32> = first[j].iter().step_by(4).copied().collect();
+            let e = explained(df, &probe, &model.tree, &pose, tol);
             if e.iter().filter(|&&x| x).count() * 10 >= 6 * e.len() {
                 fragment_of[j] = Some(i);
                 merged[i].push(j);
