@@ -94,7 +94,7 @@ pub struct Manifest {
 }
 
 /// What to install.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct InstallRequest<'a> {
     pub mesh: &'a Path,
     pub part_id: u16,
@@ -104,7 +104,30 @@ pub struct InstallRequest<'a> {
     pub signature: Option<&'a Path>,
     pub units: Units,
     pub params: &'a PrepareParams,
+    /// Descriptors of other backends (the learned network's backbone
+    /// features) computed once here and stored with the model. An error
+    /// (the backend cannot take this part) is reported as a step and the
+    /// part installs without them: the daemon then uses the handcrafted
+    /// backend or computes them at load.
+    pub describe: Option<&'a Describe<'a>>,
 }
+
+impl std::fmt::Debug for InstallRequest<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("InstallRequest")
+            .field("mesh", &self.mesh)
+            .field("part_id", &self.part_id)
+            .field("name", &self.name)
+            .field("grasps", &self.grasps)
+            .field("signature", &self.signature)
+            .field("units", &self.units)
+            .field("describe", &self.describe.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
+/// See [`InstallRequest::describe`].
+pub type Describe<'a> = dyn Fn(&crate::store::ModelBody) -> Result<Vec<crate::store::DescriptorBlock>, String> + 'a;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> InstallError + '_ {
     move |source| InstallError::Io { path: path.to_owned(), source }
@@ -274,7 +297,15 @@ pub fn install(
     on_step("copying the mesh into the store");
     write_atomic(&source_copy, &mesh_bytes).map_err(wr(&source_copy))?;
     on_step("preparing (sampling, symmetries, pyramid)");
-    let prepared = store.prepare(&source_copy, Some(&model), req.units, req.params)?;
+    let mut prepared = store.prepare(&source_copy, Some(&model), req.units, req.params)?;
+    if let Some(describe) = req.describe {
+        on_step("caching the learned backbone features");
+        match describe(&prepared.model.body) {
+            Ok(blocks) if !blocks.is_empty() => prepared = store.add_descriptors(&model, blocks)?,
+            Ok(_) => {}
+            Err(e) => on_step(&format!("learned features not cached ({e}); the part installs without them")),
+        }
+    }
     if let Some(text) = &grasps {
         let path = grasp_file_path(&store.path_of(&model));
         write_atomic(&path, text.as_bytes()).map_err(wr(&path))?;
@@ -384,7 +415,46 @@ mod tests {
             signature: None,
             units: Units::Millimetres,
             params,
+            describe: None,
         }
+    }
+
+    #[test]
+    fn described_blocks_are_stored_and_a_failing_backend_does_not_block_the_install() {
+        let tmp = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let store = ModelStore::open(tmp.path().join("store")).unwrap_or_else(|e| panic!("{e}"));
+        let a = tmp.path().join("a.stl");
+        cube_stl(&a, 40.0);
+        let p = small();
+        let block = |version: &str, value: f32| crate::store::DescriptorBlock {
+            backend: "test-net/model".into(),
+            backend_version: version.into(),
+            stage: 0,
+            rows: 2,
+            dim: 1,
+            data: vec![value, value],
+        };
+        let describe = |_: &crate::store::ModelBody| Ok(vec![block("k1", 1.0)]);
+        let r = InstallRequest { describe: Some(&describe), ..req(&a, &p) };
+        let done = install(&store, &r, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
+        let loaded = store.load(&done.model, Some(&p)).unwrap_or_else(|e| panic!("{e}"));
+        let mine: Vec<_> = loaded.model.body.descriptors.iter().filter(|b| b.backend == "test-net/model").collect();
+        assert_eq!(mine.len(), 1);
+        assert_eq!(mine[0].data, vec![1.0, 1.0]);
+        assert!(loaded.model.body.descriptors.iter().any(|b| b.backend == "fpfh"), "the FPFH block stays");
+        verify_installed(&store, 7, &done).unwrap_or_else(|e| panic!("the manifest hashes the final artifact: {e}"));
+        // The same backend and version again replaces the block.
+        let again = store.add_descriptors(&done.model, vec![block("k1", 2.0)]).unwrap_or_else(|e| panic!("{e}"));
+        let mine: Vec<_> = again.model.body.descriptors.iter().filter(|b| b.backend == "test-net/model").collect();
+        assert_eq!((mine.len(), mine[0].data[0]), (1, 2.0));
+        // A backend that cannot take the part: installed anyway, and said so.
+        let b = tmp.path().join("b.stl");
+        cube_stl(&b, 50.0);
+        let failing = |_: &crate::store::ModelBody| Err("too large for the network".to_string());
+        let r = InstallRequest { describe: Some(&failing), name: Some("other"), ..req(&b, &p) };
+        let mut steps = Vec::new();
+        install(&store, &r, &mut |s| steps.push(s.to_owned())).unwrap_or_else(|e| panic!("{e}"));
+        assert!(steps.iter().any(|s| s.contains("too large for the network")), "{steps:?}");
     }
 
     fn small() -> PrepareParams {

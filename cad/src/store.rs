@@ -493,6 +493,26 @@ impl ModelStore {
         Ok(Prepared { model, path, rebuilt: Some(reason), artifact_bytes: bytes.len() as u64 })
     }
 
+    /// Adds `blocks` to model `name`'s artifact (replacing blocks of the same
+    /// backend and version) and rewrites it atomically: descriptors another
+    /// backend computed for the model once, at install time, so loading it
+    /// for registration does not recompute them.
+    pub fn add_descriptors(&self, name: &str, blocks: Vec<DescriptorBlock>) -> Result<Prepared, StoreError> {
+        check_name(name)?;
+        let path = self.path_of(name);
+        let bytes = std::fs::read(&path)
+            .map_err(|_| StoreError::UnknownModel { name: name.to_owned(), dir: self.dir.clone() })?;
+        let mut model = decode(&bytes).map_err(|reason| StoreError::Unrecoverable { path: path.clone(), reason })?;
+        let replaced = |b: &DescriptorBlock| {
+            blocks.iter().any(|n| n.backend == b.backend && n.backend_version == b.backend_version)
+        };
+        model.body.descriptors.retain(|b| !replaced(b));
+        model.body.descriptors.extend(blocks);
+        let bytes = encode(&model);
+        write_atomic(&path, &bytes).map_err(|source| StoreError::Write { path: path.clone(), source })?;
+        Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 })
+    }
+
     /// Every artifact in the store with its state; never modifies anything.
     pub fn list(&self) -> Result<Vec<ListEntry>, StoreError> {
         let read = std::fs::read_dir(&self.dir).map_err(|source| StoreError::Dir { dir: self.dir.clone(), source })?;

@@ -144,7 +144,7 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
     let mut remaining: Vec<usize> = (0..points.len()).collect();
     let mut candidates: Vec<(crate::plane::Plane, usize, f64)> = Vec::new();
     let mut first_error = None;
-    for _ in 0..4 {
+    for _ in 0..6 {
         let subset: Vec<Point3<f64>> = remaining.iter().map(|&i| points[i]).collect();
         match ransac_plane(&subset, Some(&Vector3::z()), &ransac) {
             Ok((plane, inliers)) => {
@@ -200,7 +200,7 @@ fn finish_detection(frame: &DepthFrame, floor: crate::plane::Plane, params: &Bin
     let origin = Point3::from(z_axis * floor.offset);
     let flat: Vec<Vector2<f64>> =
         pts.iter().map(|p| Vector2::new((p - origin).dot(&x0), (p - origin).dot(&y0))).collect();
-    let (angle, _, _) = min_area_rectangle(&flat);
+    let angle = wall_angle(frame, &floor, &x0, &y0, params).unwrap_or_else(|| min_area_rectangle(&flat).0);
     // Robust extent along the rectangle's axes: stray floor-height points
     // (noise at the foot of a wall, a flying pixel) must not widen the bin.
     let (ca, sa) = (angle.cos(), angle.sin());
@@ -222,6 +222,60 @@ fn finish_detection(frame: &DepthFrame, floor: crate::plane::Plane, params: &Bin
     let spacing = s as f64 * floor.offset.abs() / frame.intrinsics.fx;
     let size = max - min + Vector2::repeat(0.5 * spacing);
     Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, 0.0] })
+}
+
+/// The bin's orientation in the floor plane (angle of its x axis from `x0`
+/// towards `y0`, in [0, π/2)) from its walls: surfaces standing upright on
+/// the floor vote with their horizontal normal, folded modulo 90°. The
+/// floor's own outline is cut up by the parts lying on it, so a rectangle
+/// fitted to it can turn; four walls of a bin outvote the flanks of the
+/// parts. `None` without clear wall evidence.
+fn wall_angle(
+    frame: &DepthFrame,
+    floor: &crate::plane::Plane,
+    x0: &Vector3<f64>,
+    y0: &Vector3<f64>,
+    params: &BinParams,
+) -> Option<f64> {
+    const BINS: usize = 180; // 0.5° each over 90°
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let mut votes = vec![0.0f64; BINS];
+    let s = params.stride.max(1);
+    for v in (0..frame.height()).step_by(s as usize) {
+        for u in (0..frame.width()).step_by(s as usize) {
+            let Some(p) = frame.point(u, v) else { continue };
+            if floor.signed_distance(&p) <= 2.0 * params.floor_clearance_m {
+                continue;
+            }
+            let Some(n) = frame.normal(u, v, 2) else { continue };
+            // Within 15° of horizontal.
+            if n.dot(&floor.normal).abs() > 0.26 {
+                continue;
+            }
+            let a = n.dot(y0).atan2(n.dot(x0)).rem_euclid(quarter);
+            votes[((a / quarter * BINS as f64) as usize).min(BINS - 1)] += 1.0;
+        }
+    }
+    let total: f64 = votes.iter().sum();
+    if total < 100.0 {
+        return None;
+    }
+    // ±2° window, circular over the 90° period.
+    let window = |k: usize| (0..9).map(|d| votes[(k + BINS + d - 4) % BINS]).sum::<f64>();
+    let (peak, support) = (0..BINS).map(|k| (k, window(k))).max_by(|a, b| a.1.total_cmp(&b.1)).unwrap_or((0, 0.0));
+    // A clear peak: uniform votes would put 5 % of them in the window.
+    if support < 0.2 * total {
+        return None;
+    }
+    // Vote-weighted mean inside the window, unwrapped around the peak.
+    let (mut sum, mut weight) = (0.0, 0.0);
+    for d in 0..9 {
+        let k = (peak + BINS + d - 4) % BINS;
+        let offset = d as f64 - 4.0;
+        sum += votes[k] * (peak as f64 + offset + 0.5);
+        weight += votes[k];
+    }
+    Some((sum / weight / BINS as f64 * quarter).rem_euclid(quarter))
 }
 
 /// The minimum-area rectangle (angle in [0, π/2), min and max corner in the
@@ -273,6 +327,12 @@ mod tests {
     /// 1.0 m inside a rotated 0.3 × 0.2 m rectangle, vertical walls 1 cm thick
     /// rising to 0.85 m, and a box part 4 cm tall on the floor.
     fn frame(rot_deg: f64) -> (DepthFrame, [f64; 2]) {
+        frame_with(rot_deg, false)
+    }
+
+    /// `covered`: a 3 cm slab also covers the floor where x + 2y > −0.05 m
+    /// (bin coordinates), leaving a slanted strip of floor in view.
+    fn frame_with(rot_deg: f64, covered: bool) -> (DepthFrame, [f64; 2]) {
         let k = Intrinsics { width: 320, height: 240, fx: 300.0, fy: 300.0, cx: 160.0, cy: 120.0 };
         let (c, s) = (rot_deg.to_radians().cos(), rot_deg.to_radians().sin());
         let mut d = vec![0f32; 320 * 240];
@@ -284,6 +344,8 @@ mod tests {
                 let inside = |z: f64, hx: f64, hy: f64| (a * z).abs() < hx && (b * z).abs() < hy;
                 let z = if inside(0.96, 0.03, 0.02) {
                     0.96
+                } else if covered && inside(0.97, 0.15, 0.1) && 0.97 * (a + 2.0 * b) > -0.05 {
+                    0.97
                 } else if inside(1.0, 0.15, 0.1) {
                     1.0
                 } else if inside(0.85, 0.15, 0.1) {
@@ -314,6 +376,24 @@ mod tests {
             // The ROI is the part's top: 6 × 4 cm at 0.96 m ≈ 18.75 × 12.5 px.
             let expected = (0.06 * 300.0 / 0.96) * (0.04 * 300.0 / 0.96);
             assert!((det.roi_pixels as f64 - expected).abs() < 0.2 * expected, "{} vs {expected}", det.roi_pixels);
+        }
+    }
+
+    #[test]
+    fn the_walls_orient_a_bin_whose_floor_is_mostly_covered() {
+        for rot in [0.0, 20.0, 35.0] {
+            let (f, _) = frame_with(rot, true);
+            let det = localize_bin(&f, &BinPrior::Detect, &BinParams::default()).expect("bin");
+            let x = det.bin.camera_from_bin.rotation * Vector3::x();
+            // The bin's x axis, folded modulo 90° against the true one.
+            let angle = x.y.atan2(x.x).to_degrees();
+            let off = (angle - rot).rem_euclid(90.0);
+            let off = off.min(90.0 - off);
+            // (The outline of the visible floor alone turns the rectangle by
+            // up to 20° here.)
+            assert!(off < 2.0, "rotation {rot}°: bin axis at {angle:.1}°");
+            let z = det.bin.camera_from_bin.translation.vector.z;
+            assert!((z - 1.0).abs() < 0.002, "floor at {z}");
         }
     }
 

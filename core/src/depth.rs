@@ -102,21 +102,22 @@ impl DepthFrame {
     /// of the horizontal and vertical differences over ±`step` pixels;
     /// `None` where a neighbour is missing or the surface is degenerate.
     pub fn normals(&self, step: u32) -> Vec<Option<Vector3<f64>>> {
+        let w = self.intrinsics.width;
+        (0..w * self.intrinsics.height).map(|i| self.normal(i % w, i / w, step)).collect()
+    }
+
+    /// The normal of [`DepthFrame::normals`] at one pixel.
+    pub fn normal(&self, u: u32, v: u32, step: u32) -> Option<Vector3<f64>> {
         let (w, h) = (self.intrinsics.width, self.intrinsics.height);
         let s = step.max(1);
-        (0..w * h)
-            .map(|i| {
-                let (u, v) = (i % w, i / w);
-                if u < s || v < s || u + s >= w || v + s >= h {
-                    return None;
-                }
-                let p = self.point(u, v)?;
-                let (l, r) = (self.point(u - s, v)?, self.point(u + s, v)?);
-                let (t, b) = (self.point(u, v - s)?, self.point(u, v + s)?);
-                let n = (r - l).cross(&(b - t)).try_normalize(1e-18)?;
-                Some(if n.dot(&p.coords) > 0.0 { -n } else { n })
-            })
-            .collect()
+        if u < s || v < s || u + s >= w || v + s >= h {
+            return None;
+        }
+        let p = self.point(u, v)?;
+        let (l, r) = (self.point(u - s, v)?, self.point(u + s, v)?);
+        let (t, b) = (self.point(u, v - s)?, self.point(u, v + s)?);
+        let n = (r - l).cross(&(b - t)).try_normalize(1e-18)?;
+        Some(if n.dot(&p.coords) > 0.0 { -n } else { n })
     }
 }
 

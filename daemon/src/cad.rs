@@ -54,6 +54,16 @@ pub struct InstallArgs {
     signature: Option<PathBuf>,
     #[arg(long, default_value = "mm")]
     units: Units,
+    /// Cache the learned network's model-side backbone features (fp32 and
+    /// int8 graphs of this manifest, e.g. models/manifest.json) in the store,
+    /// so a daemon with `[estimator] backend = "learned…"` loads the part
+    /// without running the backbone.
+    #[arg(long)]
+    learned_manifest: Option<PathBuf>,
+    /// ONNX Runtime library for --learned-manifest (default: ORT_DYLIB_PATH,
+    /// then .venv-models, then /usr/local/lib/zerobp).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
     #[command(flatten)]
     store: StoreArg,
 }
@@ -157,10 +167,43 @@ pub fn run(cmd: CadCommand) -> Result<()> {
     }
 }
 
+/// The learned network's graphs of `manifest` at both precisions, for
+/// caching backbone features at install time.
+fn learned_graphs(manifest: &Path, ort_lib: Option<&Path>) -> Result<Vec<zerobp_learned::PacGraphs>> {
+    let options = zerobp_learned::SessionOptions::default();
+    [zerobp_learned::Precision::Fp32, zerobp_learned::Precision::Int8]
+        .into_iter()
+        .map(|p| {
+            zerobp_learned::PacGraphs::open(manifest, p, ort_lib, &options)
+                .with_context(|| format!("--learned-manifest {} ({p:?} graphs)", manifest.display()))
+        })
+        .collect()
+}
+
 fn install(a: InstallArgs) -> Result<()> {
     let store = open_store(&a.store)?;
     let params = PrepareParams::default();
+    let graphs = match &a.learned_manifest {
+        Some(m) => learned_graphs(m, a.ort_lib.as_deref())?,
+        None => Vec::new(),
+    };
+    let describe = |body: &zerobp_cad::store::ModelBody| -> Result<Vec<zerobp_cad::store::DescriptorBlock>, String> {
+        let mut blocks = Vec::new();
+        for g in &graphs {
+            let m = zerobp_learned::LearnedModel::new(
+                g,
+                &body.samples.points,
+                &body.samples.normals,
+                body.diameter_m,
+                &zerobp_learned::LearnedParams::default(),
+            )
+            .map_err(|e| e.to_string())?;
+            blocks.extend(m.descriptor_blocks());
+        }
+        Ok(blocks)
+    };
     let req = zerobp_cad::install::InstallRequest {
+        describe: if graphs.is_empty() { None } else { Some(&describe) },
         mesh: &a.mesh,
         part_id: a.id,
         name: a.name.as_deref(),
@@ -388,6 +431,8 @@ struct Summary {
     discrete_symmetries: usize,
     surface_samples: usize,
     stages: Vec<StageSummary>,
+    /// Cached descriptor blocks: "backend (version…): rows × dim, stage s".
+    descriptors: Vec<String>,
 }
 
 #[derive(Debug, Serialize)]
@@ -436,6 +481,14 @@ impl Summary {
                     neighbour_count_p80: s.neighbour_counts_p80,
                 })
                 .collect(),
+            descriptors: b
+                .descriptors
+                .iter()
+                .map(|d| {
+                    let v: String = d.backend_version.chars().take(12).collect();
+                    format!("{} ({v}…): {} × {}, stage {}", d.backend, d.rows, d.dim, d.stage)
+                })
+                .collect(),
         }
     }
 
@@ -468,6 +521,9 @@ impl Summary {
                 "pyramid   stage {i}: voxel {:.2} mm, {} points, neighbours ≤ {} (p80 {})\n",
                 st.voxel_mm, st.points, st.neighbour_limit, st.neighbour_count_p80
             );
+        }
+        for d in &self.descriptors {
+            s += &format!("cached    {d}\n");
         }
         s += &format!("artifact  {} ({} KiB)\n\n", self.artifact.display(), self.artifact_bytes / 1024);
         s

@@ -28,8 +28,9 @@
 //! turns it into the prepared-model store's `DescriptorBlock`s keyed by the
 //! network's SHA-256 ([`Manifest::network_key`]), and
 //! [`LearnedModel::with_cache`] takes them back (skipping the backbone) when
-//! the key and shapes match. Writing them into the store's artifacts is the
-//! store's job and not wired yet.
+//! the key and shapes match. `zerobp cad install --learned-manifest` writes
+//! them into the part's store artifact (`ModelStore::add_descriptors`), so
+//! the daemon loads an installed part without running the backbone.
 
 pub mod graphs;
 pub mod manifest;

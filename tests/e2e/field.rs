@@ -123,3 +123,45 @@ fn an_installer_killed_at_any_moment_leaves_the_old_or_the_new_part() {
     eprintln!("{killed} installs killed midway, {finished} finished (one install takes {full} ms here)");
     assert!(killed >= 4, "the kills should mostly land inside an install");
 }
+
+/// `cad install --learned-manifest` runs the network's model-side backbone
+/// once and stores its features with the part (fp32 and int8 graphs), and
+/// `cad info` lists them; a part the network cannot take installs anyway.
+#[test]
+fn an_install_caches_the_learned_backbone_features() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let manifest = root.join("models/manifest.json");
+    if let Err(e) = zerobp_learned::locate_library(None) {
+        if std::env::var("ZEROBP_SKIP_ORT").is_ok_and(|v| v == "1") {
+            println!("SKIPPED (ZEROBP_SKIP_ORT=1): {e}");
+            return;
+        }
+        panic!("{e}\n(set ZEROBP_SKIP_ORT=1 to skip the ONNX Runtime tests)");
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = dir.path().join("store");
+    let learned = |part: &str, id: &str| {
+        zerobp()
+            .args(["cad", "install", shared_part(part).to_str().expect("utf8"), "--id", id])
+            .args(["--store", store.to_str().expect("utf8"), "--learned-manifest", manifest.to_str().expect("utf8")])
+            .output()
+            .expect("cad install")
+    };
+    let o = learned("itodd/obj_10.stl", "3");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("caching the learned backbone features"), "{err}");
+    let model = installed(&store)[0]["model"].as_str().expect("model").to_owned();
+    let o = zerobp()
+        .args(["cad", "info", &model, "--json", "--store", store.to_str().expect("utf8")])
+        .output()
+        .expect("cad info");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let blocks: Vec<&str> =
+        v["descriptors"].as_array().expect("descriptors").iter().filter_map(|d| d.as_str()).collect();
+    assert!(blocks.iter().any(|b| b.starts_with("fpfh")), "{blocks:?}");
+    for precision in ["fp32", "int8"] {
+        assert!(blocks.iter().any(|b| b.contains(precision)), "no {precision} backbone block in {blocks:?}");
+    }
+}
