@@ -393,14 +393,17 @@ pub fn register_segments(
     should_stop: &(dyn Fn() -> bool + Sync),
     on_segment: &mut SegmentHook<'_>,
 ) -> Result<(Vec<Candidate>, usize)> {
-    let first: Vec<&[u32]> = segs.iter().take(rp.max_instances).map(|s| s.pixels.as_slice()).collect();
-    for (k, pixels) in first.iter().enumerate() {
+    // Every segment may be a fragment; the largest are registered.
+    let first: Vec<&[u32]> = segs.iter().map(|s| s.pixels.as_slice()).collect();
+    let n_first = first.len().min(rp.max_instances);
+    for (k, pixels) in first.iter().take(n_first).enumerate() {
         let pts: Vec<Point3<f64>> = pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
         on_segment(k, &pts)?;
     }
     let threads = if model.learned.is_some() { 1 } else { rp.threads };
     let reg = |pixels: &&[u32]| register_pixels(df, pixels, model, params);
-    let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first, threads, should_stop, &reg);
+    let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first[..n_first], threads, should_stop, &reg);
+    poses.resize(first.len(), None);
     let mut registrations = poses.iter().filter(|p| p.is_some()).count();
 
     let centroids: Vec<Vector3<f64>> = first
@@ -461,6 +464,8 @@ pub fn register_segments(
             second.push((Some(i), union_sorted(&lists)));
         }
     }
+    let n_merges = second.len();
+    let n_remainders = remainders.len();
     second.extend(remainders.into_iter().map(|r| (None, r)));
     second.truncate(rp.max_second_pass);
     let reg2 = |s: &(Option<usize>, Vec<u32>)| register_pixels(df, &s.1, model, params);
@@ -480,6 +485,14 @@ pub fn register_segments(
             None => poses.push(Some(r)),
         }
     }
+    tracing::debug!(
+        segments = first.len(),
+        registered = n_first,
+        merges = n_merges,
+        remainders = n_remainders,
+        second_pass = second.len(),
+        "registration passes"
+    );
     let poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
     let keep = suppress_duplicates(
         &poses,
