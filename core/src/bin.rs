@@ -137,7 +137,7 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
         max_tilt_rad: params.max_floor_tilt_deg.to_radians(),
         seed: params.seed,
     };
-    // Up to four planes facing the camera, peeled off one after the other:
+    // Up to six planes facing the camera, peeled off one after the other:
     // typically the table around the bin, the bin floor, the rim and the
     // tops of flat parts. The table is the one that reaches the image
     // border; the floor is the farthest of the others with real support.
@@ -146,7 +146,15 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
     let mut first_error = None;
     for _ in 0..6 {
         let subset: Vec<Point3<f64>> = remaining.iter().map(|&i| points[i]).collect();
-        match ransac_plane(&subset, Some(&Vector3::z()), &ransac) {
+        // Table, floor and rim are parallel: after the best-supported plane
+        // the others are searched parallel to it, so that a plane slanted
+        // through the floor on one side and the table on the other (20 mm
+        // apart, both within the inlier distance somewhere) cannot win.
+        let found = match candidates.first() {
+            Some(first) => parallel_plane(&subset, &first.0.normal, params.floor_threshold_m, ransac.min_inliers),
+            None => ransac_plane(&subset, Some(&Vector3::z()), &ransac),
+        };
+        match found {
             Ok((plane, inliers)) => {
                 let border = inliers.iter().filter(|&&k| at_border[remaining[k]]).count() as f64 / inliers.len() as f64;
                 candidates.push((plane.facing(&Point3::origin()), inliers.len(), border));
@@ -174,6 +182,35 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
         })));
     };
     finish_detection(frame, floor, params)
+}
+
+/// The plane with normal `normal` holding the most `points` within
+/// `threshold_m`: a one-dimensional search over the points' heights along
+/// the normal. The offset is the median height of the inliers.
+fn parallel_plane(
+    points: &[Point3<f64>],
+    normal: &Vector3<f64>,
+    threshold_m: f64,
+    min_inliers: usize,
+) -> Result<(crate::plane::Plane, Vec<usize>), PlaneError> {
+    let mut heights: Vec<(f64, usize)> = points.iter().enumerate().map(|(i, p)| (normal.dot(&p.coords), i)).collect();
+    heights.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut best, mut lo) = ((0usize, 0usize), 0usize);
+    for hi in 0..heights.len() {
+        while heights[hi].0 - heights[lo].0 > 2.0 * threshold_m {
+            lo += 1;
+        }
+        if hi + 1 - lo > best.1 - best.0 {
+            best = (lo, hi + 1);
+        }
+    }
+    let window = &heights[best.0..best.1];
+    if window.len() < min_inliers.max(3) {
+        return Err(PlaneError::NoConsensus { best: window.len(), required: min_inliers.max(3), threshold_m });
+    }
+    let offset = window[window.len() / 2].0;
+    let inliers = heights.iter().filter(|h| (h.0 - offset).abs() <= threshold_m).map(|h| h.1).collect();
+    Ok((crate::plane::Plane { normal: *normal, offset }, inliers))
 }
 
 /// From the floor plane, the bin frame and inner rectangle: all floor-plane
@@ -395,6 +432,37 @@ mod tests {
             let z = det.bin.camera_from_bin.translation.vector.z;
             assert!((z - 1.0).abs() < 0.002, "floor at {z}");
         }
+    }
+
+    #[test]
+    fn parallel_planes_are_found_by_height() {
+        // A floor at 1.0 m (600 points), a table 2 cm farther (900), and a
+        // slanted board between them (300): searched along the table's
+        // normal, the floor comes out level and with its own points only.
+        let mut pts = Vec::new();
+        for i in 0..30 {
+            for j in 0..30 {
+                let (x, y) = (i as f64 * 0.01, j as f64 * 0.01);
+                pts.push(Point3::new(x, y, 1.02));
+                if j < 20 {
+                    pts.push(Point3::new(x, y, 1.0 + 0.0005 * ((i + j) % 3) as f64));
+                }
+                if j < 10 {
+                    // 0.99 m to 1.03 m across the patch.
+                    pts.push(Point3::new(x, y, 0.99 + 0.138 * x));
+                }
+            }
+        }
+        let up = -Vector3::z();
+        let (table, t_in) = parallel_plane(&pts, &up, 0.003, 30).expect("table");
+        // The table and the few board points at its height.
+        assert!((900..950).contains(&t_in.len()), "{} inliers", t_in.len());
+        assert!((table.offset + 1.02).abs() < 1e-9);
+        let rest: Vec<Point3<f64>> = (0..pts.len()).filter(|i| !t_in.contains(i)).map(|i| pts[i]).collect();
+        let (floor, f_in) = parallel_plane(&rest, &up, 0.003, 30).expect("floor");
+        assert!((floor.offset + 1.0005).abs() < 0.001, "floor at {}", -floor.offset);
+        assert!((600..650).contains(&f_in.len()), "{} inliers", f_in.len());
+        assert!(parallel_plane(&rest[..10], &up, 0.003, 30).is_err());
     }
 
     #[test]
