@@ -265,6 +265,39 @@ pub fn detect_symmetries(mesh: &TriMesh, params: &SymmetryParams) -> Symmetries 
     }
 }
 
+/// The turns by 2π/n (n = 2, 3, 4, 6) about the surface's principal axes
+/// and the half turns about the diagonals between two principal axes, all
+/// through the surface centroid, that pass the test of `params`. With loose
+/// `params` these are the near-symmetries a registration must tell apart
+/// (a square flange turned about its diagonal), which the group search of
+/// [`detect_symmetries`] does not visit once it has settled on an axis.
+pub fn principal_turns(mesh: &TriMesh, params: &SymmetryParams) -> Vec<Rigid3> {
+    let probe = Probe::new(mesh, mesh.diameter(), params);
+    let c = mesh.surface_centroid();
+    let (axes, _) = surface_moments(mesh, &c);
+    let tau = std::f64::consts::TAU;
+    let mut candidates: Vec<Rigid3> = Vec::new();
+    for a in &axes {
+        for n in [2u32, 3, 4, 6] {
+            for k in 1..n {
+                candidates.push(rotation_about(a, &c, tau * k as f64 / n as f64));
+            }
+        }
+    }
+    for (i, j) in [(0, 1), (1, 2), (0, 2)] {
+        for sign in [1.0, -1.0] {
+            candidates.push(rotation_about(&(axes[i] + sign * axes[j]), &c, tau / 2.0));
+        }
+    }
+    let mut out: Vec<Rigid3> = Vec::new();
+    for g in candidates {
+        if !out.iter().any(|o| o.rotation.angle_to(&g.rotation) < 1e-6) && probe.passes(&g) {
+            out.push(g);
+        }
+    }
+    out
+}
+
 /// C_n about `axis` (rotations 2πk/n, k = 1..n−1), plus with a perpendicular
 /// `flip` axis the n flips of D_n at angles πk/n from it. Built in closed form
 /// so that the group is exact, not accumulated from noisy products.
@@ -556,5 +589,26 @@ mod tests {
         assert!(s.continuous.is_empty(), "{}", s.summary());
         // The flip about the key's radial axis (x) survives.
         assert!(s.discrete.len() <= 1, "{}", s.summary());
+    }
+
+    #[test]
+    fn principal_turns_of_a_keyed_square_plate() {
+        // 40 × 40 × 4 mm with a 4 × 4 × 2 mm key near one corner on top: no
+        // symmetry, but every turn of the square is one loosely.
+        let plate = TriMesh::cuboid(Point3::new(-0.02, -0.02, -0.002), Point3::new(0.02, 0.02, 0.002));
+        let key = TriMesh::cuboid(Point3::new(0.013, 0.013, 0.002), Point3::new(0.017, 0.017, 0.004));
+        let m = plate.merged(&key);
+        assert!(principal_turns(&m, &quick()).is_empty(), "the key breaks every exact turn");
+        let loose = SymmetryParams { tolerance_frac: 0.05, quantile: 0.8, ..quick() };
+        let turns = principal_turns(&m, &loose);
+        let about = |axis: Vector3<f64>, angle: f64| {
+            turns.iter().any(|t| {
+                t.rotation.angle_to(&UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle)) < 0.05
+            })
+        };
+        use std::f64::consts::{FRAC_PI_2, PI};
+        assert!(about(Vector3::z(), FRAC_PI_2), "quarter turn about the normal: {}", turns.len());
+        assert!(about(Vector3::new(1.0, 1.0, 0.0), PI), "half turn about a diagonal: {}", turns.len());
+        assert!(about(Vector3::new(1.0, -1.0, 0.0), PI), "half turn about the other diagonal: {}", turns.len());
     }
 }

@@ -210,7 +210,8 @@ fn near_symmetries(mesh: &zerobp_core::mesh::TriMesh, exact: &Symmetries) -> Vec
             reference_points: 8000,
             ..Default::default()
         };
-        for s in zerobp_core::symmetry::detect_symmetries(mesh, &loose).discrete {
+        let found = zerobp_core::symmetry::detect_symmetries(mesh, &loose).discrete;
+        for s in found.into_iter().chain(zerobp_core::symmetry::principal_turns(mesh, &loose)) {
             let known = |e: &Rigid3| e.rotation.angle_to(&s.rotation) < 0.05;
             if !exact.discrete.iter().any(known) && !out.iter().any(known) {
                 out.push(s);
