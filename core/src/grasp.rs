@@ -1012,7 +1012,7 @@ fn own_points(
     let model_from_camera = camera_from_model.inverse();
     for nb in scene_tree.within(&centre, model.radius_m + tolerance) {
         let q = model_from_camera * scene_points[nb.index];
-        if model.tree.nearest(&q).is_some_and(|m| m.distance <= tolerance) {
+        if model.tree.has_within(&q, tolerance) {
             own[nb.index] = true;
         }
     }

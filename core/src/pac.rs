@@ -375,18 +375,11 @@ pub fn register(
         }
     }
     let thr = params.inlier_voxels * voxel;
-    let count = |camera_from_centred: &Rigid3, thr: f64| {
-        let inv = camera_from_centred.inverse();
-        scene.points.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
-    };
     // Ranking the hypotheses needs no more than a few hundred probes.
     let stride = (scene.points.len() / 400).max(1);
     let probe: Vec<Point3<f64>> = scene.points.iter().step_by(stride).copied().collect();
-    let rank = |camera_from_centred: &Rigid3| {
-        let inv = camera_from_centred.inverse();
-        probe.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
-    };
-    let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, rank(h))).collect();
+    let mut scored: Vec<(Rigid3, usize)> =
+        hypotheses.iter().map(|h| (*h, model.tree.count_within(&probe, &h.inverse(), thr))).collect();
     if scored.is_empty() {
         return Err(PacError::NoHypothesis);
     }
@@ -396,7 +389,7 @@ pub fn register(
     let (camera_from_centred, icp) =
         refine_hypotheses(&scene.points, &refine, &scored, voxel, thr, model.diameter_m, params.icp_starts)
             .ok_or(PacError::NoHypothesis)?;
-    let inliers_final = count(&camera_from_centred, thr);
+    let inliers_final = model.tree.count_within(&scene.points, &camera_from_centred.inverse(), thr);
     let camera_from_model =
         camera_from_centred * Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
     Ok(PacResult {
@@ -442,10 +435,8 @@ pub fn refine_hypotheses(
         ..icp_params
     };
     let tight = 0.5 * voxel_m;
-    let on_model = |camera_from_centred: &Rigid3| {
-        let inv = camera_from_centred.inverse();
-        scene_points.iter().filter(|p| model.tree.nearest(&(inv * *p)).is_some_and(|n| n.distance <= tight)).count()
-    };
+    let on_model =
+        |camera_from_centred: &Rigid3| model.tree.count_within(scene_points, &camera_from_centred.inverse(), tight);
     // Two-sided agreement: the share of scene points on the model, times the
     // share of camera-facing model points with a scene point near them (a
     // flipped plate explains the scene but predicts surface where none is).
@@ -457,7 +448,7 @@ pub fn refine_hypotheses(
             let pc = camera_from_centred * p;
             if (camera_from_centred.rotation * n).dot(&pc.coords) < 0.0 {
                 facing += 1;
-                if scene_tree.nearest(&pc).is_some_and(|nb| nb.distance <= thr) {
+                if scene_tree.has_within(&pc, thr) {
                     covered += 1;
                 }
             }

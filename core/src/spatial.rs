@@ -11,6 +11,8 @@ use std::num::NonZeroUsize;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Point3;
 
+use crate::transform::Rigid3;
+
 /// A k-d tree over a fixed set of points; items are indices into that set.
 pub struct KdTree3 {
     tree: Option<ImmutableKdTree<f64, 3>>,
@@ -58,6 +60,17 @@ impl KdTree3 {
         let tree = self.tree.as_ref()?;
         let r = tree.query(&[query.x, query.y, query.z]).nearest_one::<SquaredEuclidean<f64>>().execute();
         Some(Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
+    }
+
+    /// Whether an indexed point lies within `radius` (inclusive) of `query`.
+    pub fn has_within(&self, query: &Point3<f64>, radius: f64) -> bool {
+        self.nearest(query).is_some_and(|n| n.distance <= radius)
+    }
+
+    /// How many of `points`, mapped into the tree's frame by `tree_from_points`,
+    /// lie within `radius` of an indexed point: the inlier count of a pose.
+    pub fn count_within(&self, points: &[Point3<f64>], tree_from_points: &Rigid3, radius: f64) -> usize {
+        points.iter().filter(|p| self.has_within(&(tree_from_points * *p), radius)).count()
     }
 
     /// The `k` closest points, nearest first.

@@ -237,11 +237,7 @@ fn resolve_near_symmetry(df: &DepthFrame, points: &[Point3<f64>], model: &PartMo
     let stride = (points.len() / 3000).max(1);
     let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
     let score = |p: &Rigid3| {
-        let inv = p.inverse();
-        let on_model =
-            probe.iter().filter(|q| model.dense_tree.nearest(&(inv * *q)).is_some_and(|n| n.distance <= fine)).count()
-                as f64
-                / probe.len().max(1) as f64;
+        let on_model = model.dense_tree.count_within(&probe, &p.inverse(), fine) as f64 / probe.len().max(1) as f64;
         let v = zerobp_core::verify::verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, 0.34);
         v.score * on_model
     };
@@ -318,12 +314,7 @@ fn par_map<T: Sync, R: Send>(
 /// `camera_from_model` (within `tol_m` of a fine model point).
 fn explained(df: &DepthFrame, pixels: &[u32], tree: &KdTree3, camera_from_model: &Rigid3, tol_m: f64) -> Vec<bool> {
     let inv = camera_from_model.inverse();
-    pixels
-        .iter()
-        .map(|&i| {
-            df.point_at(i as usize).is_some_and(|p| tree.nearest(&(inv * p)).is_some_and(|n| n.distance <= tol_m))
-        })
-        .collect()
+    pixels.iter().map(|&i| df.point_at(i as usize).is_some_and(|p| tree.has_within(&(inv * p), tol_m))).collect()
 }
 
 /// 4-connected components of a sorted pixel set, largest first.

@@ -509,10 +509,8 @@ pub fn register_report(
     let scene_patches = patches_of(&scene0, &scene2, params.patch_points);
     let top = top_pairs(&sim, no2, params.hypotheses);
     let thr = params.inlier_voxels * model.voxel0_m;
-    let count = |camera_from_centred: &Rigid3, thr: f64| {
-        let inv = camera_from_centred.inverse();
-        scene0.iter().filter(|p| model.tree0.nearest(&(inv * *p)).is_some_and(|n| n.distance <= thr)).count()
-    };
+    let count =
+        |camera_from_centred: &Rigid3, thr: f64| model.tree0.count_within(&scene0, &camera_from_centred.inverse(), thr);
     let mut current = coarse;
     let mut scored: Vec<(Rigid3, usize)> = vec![(coarse, count(&coarse, thr))];
     for _ in 0..params.fine_steps.max(1) {
