@@ -59,6 +59,27 @@ pub struct Segment {
     pub mean_depth_m: f64,
 }
 
+impl Segment {
+    /// The segment of `pixels` (non-empty) in `frame`, with its bounding box
+    /// and mean depth.
+    pub fn from_pixels(frame: &DepthFrame, mut pixels: Vec<u32>) -> Self {
+        pixels.sort_unstable();
+        let w = frame.width();
+        let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+        let mut z = 0.0;
+        for &i in &pixels {
+            let (u, v) = (i % w, i / w);
+            u0 = u0.min(u);
+            v0 = v0.min(v);
+            u1 = u1.max(u);
+            v1 = v1.max(v);
+            z += frame.depth_at(i as usize) as f64;
+        }
+        let mean_depth_m = z / pixels.len().max(1) as f64;
+        Segment { bbox: [u0, v0, u1.saturating_sub(u0) + 1, v1.saturating_sub(v0) + 1], mean_depth_m, pixels }
+    }
+}
+
 /// Segments the pixels of `roi` in `frame`, largest first.
 pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -> Vec<Segment> {
     let (w, h) = (frame.width() as usize, frame.height() as usize);
@@ -140,21 +161,7 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
     let mut out: Vec<Segment> = segments
         .into_iter()
         .filter(|p| p.len() >= params.min_pixels)
-        .map(|mut pixels| {
-            pixels.sort_unstable();
-            let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
-            let mut z = 0.0;
-            for &i in &pixels {
-                let (u, v) = (i % w as u32, i / w as u32);
-                u0 = u0.min(u);
-                v0 = v0.min(v);
-                u1 = u1.max(u);
-                v1 = v1.max(v);
-                z += frame.depth_at(i as usize) as f64;
-            }
-            let mean_depth_m = z / pixels.len() as f64;
-            Segment { bbox: [u0, v0, u1 - u0 + 1, v1 - v0 + 1], mean_depth_m, pixels }
-        })
+        .map(|pixels| Segment::from_pixels(frame, pixels))
         .collect();
     out.sort_by(|a, b| b.pixels.len().cmp(&a.pixels.len()).then(a.pixels[0].cmp(&b.pixels[0])));
     out

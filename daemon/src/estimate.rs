@@ -279,7 +279,6 @@ fn oracle_segments(
     obj_id: u32,
     df: &DepthFrame,
 ) -> Result<Vec<zerobp_core::segment::Segment>> {
-    let w = df.width();
     let mut out = Vec::new();
     for (k, g) in f.gt.iter().enumerate() {
         let visib = f.gt_info.get(k).map_or(1.0, |i| i.visib_fract);
@@ -294,18 +293,9 @@ fn oracle_segments(
             .filter(|&(i, p)| *p != 0 && df.point_at(i).is_some())
             .map(|(i, _)| i as u32)
             .collect();
-        if pixels.len() < 50 {
-            continue;
+        if pixels.len() >= 50 {
+            out.push(zerobp_core::segment::Segment::from_pixels(df, pixels));
         }
-        let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
-        let mut z = 0.0;
-        for &i in &pixels {
-            let (u, v) = (i % w, i / w);
-            (u0, v0, u1, v1) = (u0.min(u), v0.min(v), u1.max(u), v1.max(v));
-            z += df.depth_at(i as usize) as f64;
-        }
-        let mean_depth_m = z / pixels.len() as f64;
-        out.push(zerobp_core::segment::Segment { bbox: [u0, v0, u1 - u0 + 1, v1 - v0 + 1], mean_depth_m, pixels });
     }
     out.sort_by_key(|s| std::cmp::Reverse(s.pixels.len()));
     Ok(out)
