@@ -203,6 +203,41 @@ pub fn segment_matches(segments: &[Segment], gt_masks: &[Vec<u32>], min_iou: f64
     matches
 }
 
+/// Why a ground-truth mask found no segment at IoU ≥ 0.5.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Miss {
+    /// Half of the mask lies in one segment that is more than twice its
+    /// size: it was merged with its neighbours.
+    Merged,
+    /// No segment holds half of the mask but together they hold half: the
+    /// part was cut into pieces.
+    Split,
+    /// Less than half of the mask lies in any segment (outside the region of
+    /// interest, dropped as too small, or unlinked silhouette pixels).
+    Lost,
+}
+
+/// Classifies the mask `gt` that no segment matched.
+pub fn classify_miss(segments: &[Segment], gt: &[u32]) -> Miss {
+    let (mut best, mut best_len, mut total) = (0usize, 0usize, 0usize);
+    for seg in segments {
+        let inter = sorted_intersection(&seg.pixels, gt);
+        total += inter;
+        if inter > best {
+            best = inter;
+            best_len = seg.pixels.len();
+        }
+    }
+    let half = gt.len().div_ceil(2);
+    if best >= half && best_len > 2 * best {
+        Miss::Merged
+    } else if total >= half {
+        Miss::Split
+    } else {
+        Miss::Lost
+    }
+}
+
 fn sorted_intersection(a: &[u32], b: &[u32]) -> usize {
     let (mut i, mut j, mut n) = (0, 0, 0);
     while i < a.len() && j < b.len() {
@@ -268,6 +303,18 @@ mod tests {
             segs.iter().map(|s| (s.bbox, s.pixels.len())).collect::<Vec<_>>()
         );
         assert_eq!(n_seg, 3);
+    }
+
+    #[test]
+    fn misses_are_told_apart() {
+        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0 };
+        let gt: Vec<u32> = (0..10).collect();
+        let merged = vec![seg((0..30).collect())];
+        assert_eq!(classify_miss(&merged, &gt), Miss::Merged);
+        let split = vec![seg((0..4).collect()), seg((4..8).collect())];
+        assert_eq!(classify_miss(&split, &gt), Miss::Split);
+        let lost = vec![seg((0..3).collect()), seg((20..40).collect())];
+        assert_eq!(classify_miss(&lost, &gt), Miss::Lost);
     }
 
     #[test]

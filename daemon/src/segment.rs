@@ -10,7 +10,7 @@ use zerobp_bop::dataset::{Dataset, FrameRef};
 use zerobp_core::bin::{BinBox, BinPrior};
 use zerobp_core::camera::Intrinsics;
 use zerobp_core::depth::DepthFrame;
-use zerobp_core::segment::{Segment, SegmentParams, segment_matches};
+use zerobp_core::segment::{Miss, Segment, SegmentParams, classify_miss, segment_matches};
 
 #[derive(Debug, Args)]
 pub struct SegmentArgs {
@@ -157,6 +157,7 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     let frames: Vec<&FrameRef> = ds.frames().iter().take(a.limit.unwrap_or(usize::MAX)).collect();
     let (mut matched, mut matched_any, mut n_seg, mut n_gt, mut seconds) = (0usize, 0usize, 0usize, 0usize, 0.0f64);
     let mut failures = 0;
+    let (mut merged, mut split, mut lost) = (0usize, 0usize, 0usize);
     println!("| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms |");
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (n, f) in frames.iter().enumerate() {
@@ -209,6 +210,15 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
         let matches = segment_matches(&segs, &gts, 0.5);
         let m_any = matches.len();
         let m = matches.iter().filter(|&&(_, g)| is_target[g]).count();
+        for (g, gt) in gts.iter().enumerate() {
+            if is_target[g] && !matches.iter().any(|&(_, mg)| mg == g) {
+                match classify_miss(&segs, gt) {
+                    Miss::Merged => merged += 1,
+                    Miss::Split => split += 1,
+                    Miss::Lost => lost += 1,
+                }
+            }
+        }
         let s = segs.len();
         let g = is_target.iter().filter(|&&t| t).count();
         matched += m;
@@ -232,6 +242,9 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
         matched_any as f64 / n_seg.max(1) as f64,
         matched as f64 / n_gt.max(1) as f64,
         seconds / done.max(1) as f64 * 1e3
+    );
+    println!(
+        "unmatched targets: {merged} merged with neighbours, {split} cut into pieces, {lost} mostly outside every segment"
     );
     Ok(())
 }
