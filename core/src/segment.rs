@@ -32,6 +32,21 @@ pub struct SegmentParams {
     pub normal_step: u32,
     /// Segments with fewer pixels are dropped.
     pub min_pixels: usize,
+    /// [`split_by_boundaries`]: two smooth patches merge when at least this
+    /// fraction of the links along their boundary cross a convex edge…
+    #[serde(default = "default_convex_boundary_frac")]
+    pub convex_boundary_frac: f64,
+    /// …and at least this many do.
+    #[serde(default = "default_min_boundary_links")]
+    pub min_boundary_links: u32,
+}
+
+fn default_convex_boundary_frac() -> f64 {
+    0.4
+}
+
+fn default_min_boundary_links() -> u32 {
+    3
 }
 
 impl Default for SegmentParams {
@@ -44,6 +59,8 @@ impl Default for SegmentParams {
             max_view_angle_deg: 78.0,
             normal_step: 2,
             min_pixels: 150,
+            convex_boundary_frac: default_convex_boundary_frac(),
+            min_boundary_links: default_min_boundary_links(),
         }
     }
 }
@@ -162,6 +179,158 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
         .into_iter()
         .filter(|p| p.len() >= params.min_pixels)
         .map(|pixels| Segment::from_pixels(frame, pixels))
+        .collect();
+    out.sort_by(|a, b| b.pixels.len().cmp(&a.pixels.len()).then(a.pixels[0].cmp(&b.pixels[0])));
+    out
+}
+
+/// How two neighbouring pixels relate, for [`split_by_boundaries`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Link {
+    /// Continuous with normals within `smooth_deg`, or continuous next to a
+    /// hole (no normal): one surface.
+    Smooth,
+    /// Continuous across a convex edge: a part's own edge.
+    Convex,
+    /// Continuous across a concave crease (or beyond `convex_max_deg`), or a
+    /// depth jump: where two parts may meet.
+    Against,
+    /// Nothing to say: outside the pixel set, or seen edge-on.
+    None,
+}
+
+/// Union-find root with path halving.
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        let g = parent[parent[i as usize] as usize];
+        parent[i as usize] = g;
+        i = g;
+    }
+    i
+}
+
+fn union(parent: &mut [u32], a: u32, b: u32) {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    if ra != rb {
+        parent[ra.max(rb) as usize] = ra.min(rb);
+    }
+}
+
+/// Splits one segment (`pixels`, sorted) where it joins several parts,
+/// largest piece first; pieces under `params.min_pixels` are dropped.
+///
+/// Two stages, as LCCP does on supervoxels: smooth links grow surface
+/// patches, then two touching patches merge when at least
+/// `convex_boundary_frac` of the links along their whole boundary cross a
+/// convex edge. [`segment_depth`] decides link by link, so one noisy
+/// convex-looking link in a concave crease joins two parts; deciding by the
+/// whole boundary does not, but it also cuts parts with concave features of
+/// their own (threads, inner corners) into pieces. The pipeline therefore
+/// uses it only on a segment that no pose explains.
+pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentParams) -> Vec<Segment> {
+    let Some(&first) = pixels.first() else { return Vec::new() };
+    let fw = frame.width();
+    let (mut u0, mut v0, mut u1, mut v1) = (first % fw, first / fw, first % fw, first / fw);
+    for &i in pixels {
+        u0 = u0.min(i % fw);
+        u1 = u1.max(i % fw);
+        v0 = v0.min(i / fw);
+        v1 = v1.max(i / fw);
+    }
+    let (w, h) = ((u1 - u0 + 1) as usize, (v1 - v0 + 1) as usize);
+    let local = |i: u32| ((i / fw - v0) as usize) * w + (i % fw - u0) as usize;
+    let global = |l: usize| (v0 + (l / w) as u32) * fw + u0 + (l % w) as u32;
+    let mut inside = vec![false; w * h];
+    for &i in pixels {
+        inside[local(i)] = true;
+    }
+    let normals: Vec<Option<Vector3<f64>>> =
+        (0..w * h)
+            .map(|l| {
+                if inside[l] {
+                    frame.normal(u0 + (l % w) as u32, v0 + (l / w) as u32, params.normal_step)
+                } else {
+                    None
+                }
+            })
+            .collect();
+    let cos_smooth = params.smooth_deg.to_radians().cos();
+    let cos_convex = params.convex_max_deg.to_radians().cos();
+    let min_facing = params.max_view_angle_deg.to_radians().cos();
+    let link = |a: usize, b: usize| -> Link {
+        if !inside[a] || !inside[b] {
+            return Link::None;
+        }
+        let (ga, gb) = (global(a) as usize, global(b) as usize);
+        let tol = params.depth_jump_abs_m + params.depth_jump_rel * frame.depth_at(ga) as f64;
+        let (Some(pa), Some(pb)) = (frame.point_at(ga), frame.point_at(gb)) else { return Link::None };
+        let d: Vector3<f64> = pb - pa;
+        let (Some(na), Some(nb)) = (normals[a], normals[b]) else {
+            return if d.z.abs() <= tol { Link::Smooth } else { Link::Against };
+        };
+        let ray_a = pa.coords / pa.coords.norm();
+        let ray_b = pb.coords / pb.coords.norm();
+        if na.dot(&ray_a).abs() < min_facing || nb.dot(&ray_b).abs() < min_facing {
+            return Link::None;
+        }
+        if na.dot(&d).abs().max(nb.dot(&d).abs()) > tol {
+            return Link::Against;
+        }
+        let c = na.dot(&nb);
+        if c >= cos_smooth {
+            Link::Smooth
+        } else if c >= cos_convex && (nb - na).dot(&d) > 0.0 {
+            Link::Convex
+        } else {
+            Link::Against
+        }
+    };
+    let mut links = Vec::new();
+    let mut parent: Vec<u32> = (0..(w * h) as u32).collect();
+    for a in 0..w * h {
+        if !inside[a] {
+            continue;
+        }
+        let right = (a % w + 1 < w).then(|| a + 1);
+        let down = (a / w + 1 < h).then(|| a + w);
+        for b in [right, down].into_iter().flatten() {
+            match link(a, b) {
+                Link::Smooth => union(&mut parent, a as u32, b as u32),
+                Link::None => {}
+                l => links.push((a as u32, b as u32, l == Link::Convex)),
+            }
+        }
+    }
+    // Boundary votes between patches: [convex, against].
+    let mut votes: std::collections::HashMap<(u32, u32), [u32; 2]> = std::collections::HashMap::new();
+    for (a, b, convex) in links {
+        let (ra, rb) = (find(&mut parent, a), find(&mut parent, b));
+        if ra != rb {
+            votes.entry((ra.min(rb), ra.max(rb))).or_default()[usize::from(!convex)] += 1;
+        }
+    }
+    let mut merges: Vec<(u32, u32)> = votes
+        .into_iter()
+        .filter(|(_, [convex, against])| {
+            *convex >= params.min_boundary_links
+                && *convex as f64 >= params.convex_boundary_frac * (*convex + *against) as f64
+        })
+        .map(|(k, _)| k)
+        .collect();
+    merges.sort_unstable();
+    for (a, b) in merges {
+        union(&mut parent, a, b);
+    }
+    let mut by_root: std::collections::HashMap<u32, Vec<u32>> = std::collections::HashMap::new();
+    for l in 0..w * h {
+        if inside[l] {
+            by_root.entry(find(&mut parent, l as u32)).or_default().push(global(l));
+        }
+    }
+    let mut out: Vec<Segment> = by_root
+        .into_values()
+        .filter(|p| p.len() >= params.min_pixels)
+        .map(|p| Segment::from_pixels(frame, p))
         .collect();
     out.sort_by(|a, b| b.pixels.len().cmp(&a.pixels.len()).then(a.pixels[0].cmp(&b.pixels[0])));
     out
@@ -303,6 +472,44 @@ mod tests {
             segs.iter().map(|s| (s.bbox, s.pixels.len())).collect::<Vec<_>>()
         );
         assert_eq!(n_seg, 3);
+    }
+
+    #[test]
+    fn a_valley_splits_at_its_boundary_and_a_roof_does_not() {
+        let k = Intrinsics { width: 200, height: 120, fx: 1000.0, fy: 1000.0, cx: 100.0, cy: 60.0 };
+        // Left: a valley (two flanks at 45° meeting in a right-angled
+        // concave crease at v = 60). Right: a roof (a convex ridge, as
+        // sharp). About 0.9 mm pixels, depth noise ±0.2 mm.
+        let mut d = vec![1.0f32; 200 * 120];
+        let (mut valley, mut roof, mut upper) = (Vec::new(), Vec::new(), Vec::new());
+        let mut seed = 7u64;
+        for v in 20..100u32 {
+            for u in 0..200u32 {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let noise = ((seed >> 33) as f32 / (1u64 << 31) as f32 - 0.5) * 0.0004;
+                let i = v * 200 + u;
+                let dv = (v as f32 - 60.0).abs();
+                if (20..90).contains(&u) {
+                    valley.push(i);
+                    if v < 60 {
+                        upper.push(i);
+                    }
+                    d[i as usize] = 0.95 - 0.00095 * dv + noise;
+                } else if (120..190).contains(&u) {
+                    roof.push(i);
+                    d[i as usize] = 0.80 + 0.0008 * dv + noise;
+                }
+            }
+        }
+        let f = DepthFrame::try_new(k, d).expect("valid");
+        let params = SegmentParams { min_pixels: 200, ..SegmentParams::default() };
+        let pieces = split_by_boundaries(&f, &valley, &params);
+        assert_eq!(pieces.len(), 2, "{:?}", pieces.iter().map(|p| p.pixels.len()).collect::<Vec<_>>());
+        let (matched, _, _) = segmentation_scores(&pieces, &[upper], 0.8);
+        assert_eq!(matched, 1, "one piece is the upper flank");
+        let whole = split_by_boundaries(&f, &roof, &params);
+        assert_eq!(whole.len(), 1, "{:?}", whole.iter().map(|p| p.pixels.len()).collect::<Vec<_>>());
+        assert!(whole[0].pixels.len() * 100 >= roof.len() * 85, "{} of {}", whole[0].pixels.len(), roof.len());
     }
 
     #[test]

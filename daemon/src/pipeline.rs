@@ -162,12 +162,18 @@ pub fn segment_frame(
 ) -> Result<(BinDetection, Vec<Segment>)> {
     let det = localize_bin(df, prior, &BinParams::default()).with_context(|| format!("bin of {what}"))?;
     if let Some(d) = diameter_m {
-        let z = det.bin.camera_from_bin.translation.vector.norm().max(0.1);
-        let side_px = d * df.intrinsics.fx / z;
-        params.min_pixels = params.min_pixels.max((0.02 * side_px * side_px) as usize);
+        let z = det.bin.camera_from_bin.translation.vector.norm();
+        params.min_pixels = min_segment_pixels(df, d, z, params.min_pixels);
     }
     let segs = segment_depth(df, &det.roi, &params);
     Ok((det, segs))
+}
+
+/// The smallest segment worth registering for a part of `diameter_m` at
+/// depth `z_m`: 2 % of its projected bounding square, and `floor` pixels.
+fn min_segment_pixels(df: &DepthFrame, diameter_m: f64, z_m: f64, floor: usize) -> usize {
+    let side_px = diameter_m * df.intrinsics.fx / z_m.max(0.1);
+    floor.max((0.02 * side_px * side_px) as usize)
 }
 
 /// How one frame's segments are registered.
@@ -242,7 +248,9 @@ fn resolve_near_symmetry(df: &DepthFrame, points: &[Point3<f64>], model: &PartMo
         v.score * on_model
     };
     let Ok(target) = zerobp_core::icp::PlaneTarget::new(&model.points, &model.normals) else { return pose };
-    let Ok(vs) = zerobp_core::cloud::voxel_subsample(points, 0.03 * model.diameter_m) else { return pose };
+    // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
+    // against 0.484 AR on the dev suite) at 45 % of the ICP time.
+    let Ok(vs) = zerobp_core::cloud::voxel_subsample(points, 0.045 * model.diameter_m) else { return pose };
     let icp = zerobp_core::icp::IcpParams {
         max_correspondence_m: 0.05 * model.diameter_m,
         ..zerobp_core::icp::IcpParams::for_diameter(model.diameter_m)
@@ -361,6 +369,12 @@ fn union_sorted(lists: &[&[u32]]) -> Vec<u32> {
     all
 }
 
+/// A first-pass pose scored below this explains too little of its segment:
+/// the segment is split at its boundaries for the second pass.
+const FAILED_SCORE: f64 = 0.15;
+/// The largest pieces of such a split that are registered.
+const PIECES_PER_SPLIT: usize = 2;
+
 /// Registers the frame's segments to `model` in two passes, verifies each
 /// pose against the depth and drops duplicates.
 ///
@@ -370,7 +384,10 @@ fn union_sorted(lists: &[&[u32]]) -> Vec<u32> {
 /// poses repair both: a segment mostly explained by a better-scored pose of
 /// a neighbour is that neighbour's fragment — the two are registered again
 /// as one — and the pixels a good pose leaves unexplained, when they form a
-/// part-sized piece, are registered as a segment of their own.
+/// part-sized piece, are registered as a segment of their own. A segment
+/// whose own pose fails verification is split where its boundaries are
+/// mostly concave ([`split_by_boundaries`](zerobp_core::segment::split_by_boundaries))
+/// and its largest pieces are registered.
 ///
 /// `should_stop` is polled between registrations (a cancelled cycle stops
 /// early). Returns the kept candidates, best first, and the number of
@@ -447,6 +464,27 @@ pub fn register_segments(
             }
         }
     }
+    // A segment no pose explains (its own registration failed
+    // verification) may join several parts: split at its boundaries.
+    let mut splits: Vec<Vec<u32>> = Vec::new();
+    for i in 0..n_first {
+        if fragment_of[i].is_some() || poses[i].is_some_and(|p| p.1 >= FAILED_SCORE) || should_stop() {
+            continue;
+        }
+        let sp = SegmentParams {
+            min_pixels: min_segment_pixels(
+                df,
+                model.diameter_m,
+                segs[i].mean_depth_m,
+                SegmentParams::default().min_pixels,
+            ),
+            ..SegmentParams::default()
+        };
+        let pieces = zerobp_core::segment::split_by_boundaries(df, first[i], &sp);
+        if pieces.len() >= 2 {
+            splits.extend(pieces.into_iter().take(PIECES_PER_SPLIT).map(|p| p.pixels));
+        }
+    }
     // Each merge competes with the pose it grew from; remainders are new.
     let mut second: Vec<(Option<usize>, Vec<u32>)> = Vec::new();
     for (i, m) in merged.iter().enumerate() {
@@ -458,7 +496,9 @@ pub fn register_segments(
     }
     let n_merges = second.len();
     let n_remainders = remainders.len();
+    let n_splits = splits.len();
     second.extend(remainders.into_iter().map(|r| (None, r)));
+    second.extend(splits.into_iter().map(|r| (None, r)));
     second.truncate(rp.max_second_pass);
     let reg2 = |s: &(Option<usize>, Vec<u32>)| register_pixels(df, &s.1, model, params);
     let again = par_map(&second, threads, should_stop, &reg2);
@@ -482,6 +522,7 @@ pub fn register_segments(
         registered = n_first,
         merges = n_merges,
         remainders = n_remainders,
+        splits = n_splits,
         second_pass = second.len(),
         "registration passes"
     );
