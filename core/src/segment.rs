@@ -101,43 +101,11 @@ impl Segment {
 pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -> Vec<Segment> {
     let (w, h) = (frame.width() as usize, frame.height() as usize);
     let normals = frame.normals(params.normal_step);
-    let cos_smooth = params.smooth_deg.to_radians().cos();
-    let cos_convex = params.convex_max_deg.to_radians().cos();
-    let min_facing = params.max_view_angle_deg.to_radians().cos();
-    let linked = |a: usize, b: usize| -> bool {
-        if !roi[a] || !roi[b] {
-            return false;
-        }
-        let za = frame.depth_at(a) as f64;
-        let tol = params.depth_jump_abs_m + params.depth_jump_rel * za;
-        let (Some(pa), Some(pb)) = (frame.point_at(a), frame.point_at(b)) else { return false };
-        let d: Vector3<f64> = pb - pa;
-        let (Some(na), Some(nb)) = (normals[a], normals[b]) else {
-            // Without normals (near holes) depth continuity alone decides.
-            return d.z.abs() <= tol;
-        };
-        // Silhouettes and flying pixels (mixed returns at occlusion edges)
-        // are seen almost edge-on: they never link, so they cannot bridge an
-        // upper part to the one below it.
-        let ray_a = pa.coords / pa.coords.norm();
-        let ray_b = pb.coords / pb.coords.norm();
-        if na.dot(&ray_a).abs() < min_facing || nb.dot(&ray_b).abs() < min_facing {
-            return false;
-        }
-        // Continuity off both tangent planes, so steep flanks (large depth
-        // steps between pixels) stay connected but occlusion steps do not.
-        if na.dot(&d).abs().max(nb.dot(&d).abs()) > tol {
-            return false;
-        }
-        let c = na.dot(&nb);
-        if c >= cos_smooth {
-            return true;
-        }
-        if c < cos_convex {
-            return false;
-        }
-        // Convex when the normals diverge along the step from a to b.
-        (nb - na).dot(&d) > 0.0
+    let cos = Cosines::of(params);
+    let linked = |a: usize, b: usize| {
+        roi[a]
+            && roi[b]
+            && matches!(classify_link(frame, a, b, (normals[a], normals[b]), params, &cos), Link::Smooth | Link::Convex)
     };
     let mut label = vec![u32::MAX; w * h];
     let mut segments = Vec::new();
@@ -184,7 +152,7 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
     out
 }
 
-/// How two neighbouring pixels relate, for [`split_by_boundaries`].
+/// How two neighbouring pixels relate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Link {
     /// Continuous with normals within `smooth_deg`, or continuous next to a
@@ -192,11 +160,73 @@ enum Link {
     Smooth,
     /// Continuous across a convex edge: a part's own edge.
     Convex,
-    /// Continuous across a concave crease (or beyond `convex_max_deg`), or a
-    /// depth jump: where two parts may meet.
+    /// Continuous across a concave crease, or beyond `convex_max_deg`.
+    Concave,
+    /// A depth jump off the tangent planes: an occlusion step.
+    Jump,
+    /// Concave or a jump: where two parts may meet
+    /// ([`split_by_boundaries`]).
     Against,
-    /// Nothing to say: outside the pixel set, or seen edge-on.
+    /// Nothing to say: no depth, or a pixel seen edge-on.
     None,
+}
+
+/// The angle limits of [`SegmentParams`] as cosines, computed once.
+struct Cosines {
+    smooth: f64,
+    convex: f64,
+    facing: f64,
+}
+
+impl Cosines {
+    fn of(params: &SegmentParams) -> Self {
+        Self {
+            smooth: params.smooth_deg.to_radians().cos(),
+            convex: params.convex_max_deg.to_radians().cos(),
+            facing: params.max_view_angle_deg.to_radians().cos(),
+        }
+    }
+}
+
+/// The link between pixels `a` and `b` (indices into `frame`) with their
+/// normals.
+fn classify_link(
+    frame: &DepthFrame,
+    a: usize,
+    b: usize,
+    (na, nb): (Option<Vector3<f64>>, Option<Vector3<f64>>),
+    params: &SegmentParams,
+    cos: &Cosines,
+) -> Link {
+    let tol = params.depth_jump_abs_m + params.depth_jump_rel * frame.depth_at(a) as f64;
+    let (Some(pa), Some(pb)) = (frame.point_at(a), frame.point_at(b)) else { return Link::None };
+    let d: Vector3<f64> = pb - pa;
+    let (Some(na), Some(nb)) = (na, nb) else {
+        // Without normals (near holes) depth continuity alone decides.
+        return if d.z.abs() <= tol { Link::Smooth } else { Link::Jump };
+    };
+    // Silhouettes and flying pixels (mixed returns at occlusion edges) are
+    // seen almost edge-on: they never link, so they cannot bridge an upper
+    // part to the one below it.
+    let ray_a = pa.coords / pa.coords.norm();
+    let ray_b = pb.coords / pb.coords.norm();
+    if na.dot(&ray_a).abs() < cos.facing || nb.dot(&ray_b).abs() < cos.facing {
+        return Link::None;
+    }
+    // Continuity off both tangent planes, so steep flanks (large depth steps
+    // between pixels) stay connected but occlusion steps do not.
+    if na.dot(&d).abs().max(nb.dot(&d).abs()) > tol {
+        return Link::Jump;
+    }
+    let c = na.dot(&nb);
+    if c >= cos.smooth {
+        Link::Smooth
+    } else if c >= cos.convex && (nb - na).dot(&d) > 0.0 {
+        // Convex when the normals diverge along the step from a to b.
+        Link::Convex
+    } else {
+        Link::Concave
+    }
 }
 
 /// Union-find root with path halving.
@@ -254,35 +284,14 @@ pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentP
                 }
             })
             .collect();
-    let cos_smooth = params.smooth_deg.to_radians().cos();
-    let cos_convex = params.convex_max_deg.to_radians().cos();
-    let min_facing = params.max_view_angle_deg.to_radians().cos();
+    let cos = Cosines::of(params);
     let link = |a: usize, b: usize| -> Link {
         if !inside[a] || !inside[b] {
             return Link::None;
         }
-        let (ga, gb) = (global(a) as usize, global(b) as usize);
-        let tol = params.depth_jump_abs_m + params.depth_jump_rel * frame.depth_at(ga) as f64;
-        let (Some(pa), Some(pb)) = (frame.point_at(ga), frame.point_at(gb)) else { return Link::None };
-        let d: Vector3<f64> = pb - pa;
-        let (Some(na), Some(nb)) = (normals[a], normals[b]) else {
-            return if d.z.abs() <= tol { Link::Smooth } else { Link::Against };
-        };
-        let ray_a = pa.coords / pa.coords.norm();
-        let ray_b = pb.coords / pb.coords.norm();
-        if na.dot(&ray_a).abs() < min_facing || nb.dot(&ray_b).abs() < min_facing {
-            return Link::None;
-        }
-        if na.dot(&d).abs().max(nb.dot(&d).abs()) > tol {
-            return Link::Against;
-        }
-        let c = na.dot(&nb);
-        if c >= cos_smooth {
-            Link::Smooth
-        } else if c >= cos_convex && (nb - na).dot(&d) > 0.0 {
-            Link::Convex
-        } else {
-            Link::Against
+        match classify_link(frame, global(a) as usize, global(b) as usize, (normals[a], normals[b]), params, &cos) {
+            Link::Concave | Link::Jump => Link::Against,
+            l => l,
         }
     };
     let mut links = Vec::new();
@@ -296,7 +305,7 @@ pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentP
         for b in [right, down].into_iter().flatten() {
             match link(a, b) {
                 Link::Smooth => union(&mut parent, a as u32, b as u32),
-                Link::None => {}
+                Link::None | Link::Concave | Link::Jump => {}
                 l => links.push((a as u32, b as u32, l == Link::Convex)),
             }
         }
