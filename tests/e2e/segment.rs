@@ -41,8 +41,7 @@ fn segments_a_synthetic_bin_and_scores_it() {
         let o = run(&args);
         let (stdout, stderr) = text(&o);
         assert!(o.status.success(), "{stdout}{stderr}");
-        let summary = stdout.lines().last().expect("summary line");
-        assert!(summary.starts_with("segments "), "{summary}");
+        let summary = stdout.lines().find(|l| l.starts_with("segments ")).expect("summary line");
         // Five well-separated parts per bin: some targets must be found.
         let matched: usize = summary
             .split("targets ")
@@ -52,6 +51,20 @@ fn segments_a_synthetic_bin_and_scores_it() {
             .and_then(|s| s.parse().ok())
             .expect("matched count");
         assert!(matched >= 1, "{summary}");
+        // Every unmatched target is told why.
+        let targets: usize = summary
+            .split("top-layer targets ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .and_then(|s| s.parse().ok())
+            .expect("target count");
+        let misses = stdout.lines().find(|l| l.starts_with("unmatched targets: ")).expect("miss line");
+        let told: usize = misses
+            .trim_start_matches("unmatched targets: ")
+            .split(", ")
+            .filter_map(|part| part.split(' ').next()?.parse::<usize>().ok())
+            .sum();
+        assert_eq!(told, targets - matched, "{summary}\n{misses}");
     }
     assert_eq!(std::fs::read_dir(&overlays).expect("overlays").count(), 2);
     let o = run(&["segment", "--dataset", dir.path().join("nope").to_str().expect("utf8")]);
