@@ -81,20 +81,27 @@ impl Segment {
     /// and mean depth.
     pub fn from_pixels(frame: &DepthFrame, mut pixels: Vec<u32>) -> Self {
         pixels.sort_unstable();
-        let w = frame.width();
-        let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
-        let mut z = 0.0;
-        for &i in &pixels {
-            let (u, v) = (i % w, i / w);
-            u0 = u0.min(u);
-            v0 = v0.min(v);
-            u1 = u1.max(u);
-            v1 = v1.max(v);
-            z += frame.depth_at(i as usize) as f64;
-        }
+        let z: f64 = pixels.iter().map(|&i| frame.depth_at(i as usize) as f64).sum();
         let mean_depth_m = z / pixels.len().max(1) as f64;
-        Segment { bbox: [u0, v0, u1.saturating_sub(u0) + 1, v1.saturating_sub(v0) + 1], mean_depth_m, pixels }
+        Segment { bbox: pixel_bbox(frame.width(), &pixels), mean_depth_m, pixels }
     }
+}
+
+/// (x, y, w, h) of the pixel indices `pixels` (row-major, `width` wide);
+/// all zero for none.
+fn pixel_bbox(width: u32, pixels: &[u32]) -> [u32; 4] {
+    let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+    for &i in pixels {
+        let (u, v) = (i % width, i / width);
+        u0 = u0.min(u);
+        v0 = v0.min(v);
+        u1 = u1.max(u);
+        v1 = v1.max(v);
+    }
+    if pixels.is_empty() {
+        return [0; 4];
+    }
+    [u0, v0, u1 - u0 + 1, v1 - v0 + 1]
 }
 
 /// Segments the pixels of `roi` in `frame`, largest first.
@@ -164,9 +171,6 @@ enum Link {
     Concave,
     /// A depth jump off the tangent planes: an occlusion step.
     Jump,
-    /// Concave or a jump: where two parts may meet
-    /// ([`split_by_boundaries`]).
-    Against,
     /// Nothing to say: no depth, or a pixel seen edge-on.
     None,
 }
@@ -258,16 +262,12 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
 /// their own (threads, inner corners) into pieces. The pipeline therefore
 /// uses it only on a segment that no pose explains.
 pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentParams) -> Vec<Segment> {
-    let Some(&first) = pixels.first() else { return Vec::new() };
-    let fw = frame.width();
-    let (mut u0, mut v0, mut u1, mut v1) = (first % fw, first / fw, first % fw, first / fw);
-    for &i in pixels {
-        u0 = u0.min(i % fw);
-        u1 = u1.max(i % fw);
-        v0 = v0.min(i / fw);
-        v1 = v1.max(i / fw);
+    if pixels.is_empty() {
+        return Vec::new();
     }
-    let (w, h) = ((u1 - u0 + 1) as usize, (v1 - v0 + 1) as usize);
+    let fw = frame.width();
+    let [u0, v0, bw, bh] = pixel_bbox(fw, pixels);
+    let (w, h) = (bw as usize, bh as usize);
     let local = |i: u32| ((i / fw - v0) as usize) * w + (i % fw - u0) as usize;
     let global = |l: usize| (v0 + (l / w) as u32) * fw + u0 + (l % w) as u32;
     let mut inside = vec![false; w * h];
@@ -289,10 +289,7 @@ pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentP
         if !inside[a] || !inside[b] {
             return Link::None;
         }
-        match classify_link(frame, global(a) as usize, global(b) as usize, (normals[a], normals[b]), params, &cos) {
-            Link::Concave | Link::Jump => Link::Against,
-            l => l,
-        }
+        classify_link(frame, global(a) as usize, global(b) as usize, (normals[a], normals[b]), params, &cos)
     };
     let mut links = Vec::new();
     let mut parent: Vec<u32> = (0..(w * h) as u32).collect();
@@ -303,9 +300,10 @@ pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentP
         let right = (a % w + 1 < w).then(|| a + 1);
         let down = (a / w + 1 < h).then(|| a + w);
         for b in [right, down].into_iter().flatten() {
+            // Concave creases and jumps vote against a merge.
             match link(a, b) {
                 Link::Smooth => union(&mut parent, a as u32, b as u32),
-                Link::None | Link::Concave | Link::Jump => {}
+                Link::None => {}
                 l => links.push((a as u32, b as u32, l == Link::Convex)),
             }
         }
@@ -491,11 +489,10 @@ mod tests {
         // sharp). About 0.9 mm pixels, depth noise ±0.2 mm.
         let mut d = vec![1.0f32; 200 * 120];
         let (mut valley, mut roof, mut upper) = (Vec::new(), Vec::new(), Vec::new());
-        let mut seed = 7u64;
+        let mut rng = crate::rng::SplitMix64::new(7);
         for v in 20..100u32 {
             for u in 0..200u32 {
-                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                let noise = ((seed >> 33) as f32 / (1u64 << 31) as f32 - 0.5) * 0.0004;
+                let noise = ((rng.next_f64() - 0.5) * 0.0004) as f32;
                 let i = v * 200 + u;
                 let dv = (v as f32 - 60.0).abs();
                 if (20..90).contains(&u) {

@@ -465,20 +465,21 @@ pub fn register_segments(
         }
     }
     // A segment no pose explains (its own registration failed
-    // verification) may join several parts: split at its boundaries.
+    // verification) may join several parts: split at its boundaries, while
+    // the second pass has room after the merges and remainders.
+    let room = rp.max_second_pass.saturating_sub(merged.iter().filter(|m| !m.is_empty()).count() + remainders.len());
     let mut splits: Vec<Vec<u32>> = Vec::new();
+    let defaults = SegmentParams::default();
     for i in 0..n_first {
-        if fragment_of[i].is_some() || poses[i].is_some_and(|p| p.1 >= FAILED_SCORE) || should_stop() {
+        if splits.len() >= room || should_stop() {
+            break;
+        }
+        if fragment_of[i].is_some() || poses[i].is_some_and(|p| p.1 >= FAILED_SCORE) {
             continue;
         }
         let sp = SegmentParams {
-            min_pixels: min_segment_pixels(
-                df,
-                model.diameter_m,
-                segs[i].mean_depth_m,
-                SegmentParams::default().min_pixels,
-            ),
-            ..SegmentParams::default()
+            min_pixels: min_segment_pixels(df, model.diameter_m, segs[i].mean_depth_m, defaults.min_pixels),
+            ..defaults
         };
         let pieces = zerobp_core::segment::split_by_boundaries(df, first[i], &sp);
         if pieces.len() >= 2 {
