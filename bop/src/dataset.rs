@@ -11,7 +11,7 @@
 //! BOP has them; the types below keep the file's units and field names, and
 //! the only conversions to zerobp's metres are [`GtPose::camera_from_model`],
 //! [`GtPose::from_camera_from_model`] and [`ModelInfo`]'s symmetry helpers,
-//! all through `zerobp_core::transform::{from_bop, to_bop}`.
+//! all through `zerobp_core::geometry::transform::{from_bop, to_bop}`.
 //!
 //! Everything read is validated when the dataset is opened (ids consistent
 //! across files, rotations proper, depth scale positive), so a consumer sees
@@ -28,9 +28,9 @@ use image::DynamicImage;
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use zerobp_cad::store::ModelBody;
-use zerobp_core::mesh::{Aabb, TriMesh};
-use zerobp_core::symmetry::{ContinuousSymmetry, Symmetries};
-use zerobp_core::transform::{MM_PER_M, Rigid3, from_bop, rigid_from_rotation_translation, to_bop};
+use zerobp_core::geometry::mesh::{Aabb, TriMesh};
+use zerobp_core::geometry::symmetry::{ContinuousSymmetry, Symmetries};
+use zerobp_core::geometry::transform::{MM_PER_M, Rigid3, from_bop, rigid_from_rotation_translation, to_bop};
 
 use crate::error::BopError;
 use crate::io::{
@@ -782,7 +782,7 @@ mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
     use zerobp_cad::load::{Units, load_mesh};
-    use zerobp_core::symmetry::rotation_about;
+    use zerobp_core::geometry::symmetry::rotation_about;
 
     fn camera() -> CameraParams {
         CameraParams {

@@ -14,8 +14,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use zerobp_cad::load::{Units, load_mesh};
+use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
 use zerobp_core::metrics::{Estimate, GtInstance, ImageGt, ObjectModel};
-use zerobp_core::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
 
 use crate::dataset::{FrameRef, read_models_info};
 use crate::error::BopError;

@@ -14,7 +14,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use nalgebra::Matrix3;
-use zerobp_core::transform::{Rigid3, from_bop, to_bop};
+use zerobp_core::geometry::transform::{Rigid3, from_bop, to_bop};
 
 use crate::error::BopError;
 use crate::io::{read_bytes, write_durable};

@@ -37,8 +37,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use zerobp_core::camera::Intrinsics;
-use zerobp_core::transform::Rigid3;
+use zerobp_core::geometry::camera::Intrinsics;
+use zerobp_core::geometry::transform::Rigid3;
 
 use crate::dataset::{CameraParams, FrameRef, GtPose, rigid_from_row_major_mm};
 use crate::error::BopError;

@@ -13,10 +13,10 @@ use zerobp_bop::dataset::{
 };
 use zerobp_bop::eval::{ModelNaming, estimates, ground_truth, gt_obj_ids, load_eval_models};
 use zerobp_bop::results::{PoseEstimate, read_results_csv, write_results_csv};
-use zerobp_core::mesh::TriMesh;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::symmetry::{ContinuousSymmetry, Symmetries};
+use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::metrics::{EstimateLimit, EvalParams, EvalReport, evaluate};
-use zerobp_core::symmetry::{ContinuousSymmetry, Symmetries};
-use zerobp_core::transform::Rigid3;
 
 /// An L of two boxes with unequal arms (60 and 40 mm, 20 mm thick): no
 /// rotational symmetry. Diameter √(60² + 40² + 20²) = 74.83 mm.

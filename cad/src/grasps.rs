@@ -58,8 +58,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 use thiserror::Error;
+use zerobp_core::geometry::transform::{MM_PER_M, Rigid3};
 use zerobp_core::grasp::{ApproachLimits, Grasp, GraspError, Gripper};
-use zerobp_core::transform::{MM_PER_M, Rigid3};
 
 /// Why a grasp file could not be used.
 #[derive(Debug, Error)]

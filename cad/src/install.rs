@@ -391,8 +391,10 @@ mod tests {
 
     fn cube_stl(path: &Path, size: f32) {
         let h = size as f64 / 2000.0;
-        let mesh =
-            zerobp_core::mesh::TriMesh::cuboid(nalgebra::Point3::new(-h, -h, -h), nalgebra::Point3::new(h, h, h));
+        let mesh = zerobp_core::geometry::mesh::TriMesh::cuboid(
+            nalgebra::Point3::new(-h, -h, -h),
+            nalgebra::Point3::new(h, h, h),
+        );
         let mut s = String::from("solid c\n");
         for t in mesh.triangles() {
             s += "facet normal 0 0 0\nouter loop\n";
@@ -403,7 +405,7 @@ mod tests {
             s += "endloop\nendfacet\n";
         }
         s += "endsolid c\n";
-        std::fs::write(path, s).unwrap_or_default();
+        std::fs::write(path, s).expect("write the test fixture");
     }
 
     fn req<'a>(mesh: &'a Path, params: &'a PrepareParams) -> InstallRequest<'a> {
@@ -484,10 +486,10 @@ mod tests {
         assert_eq!(table.get(&1).map(String::as_str), Some("other"));
         // A changed artifact is caught.
         let path = store.path_of(&second.model);
-        let mut bytes = std::fs::read(&path).unwrap_or_default();
+        let mut bytes = std::fs::read(&path).expect("read the test fixture");
         let n = bytes.len();
         bytes[n / 2] ^= 1;
-        std::fs::write(&path, bytes).unwrap_or_default();
+        std::fs::write(&path, bytes).expect("write the test fixture");
         let (table, bad) = part_table(&store, &BTreeMap::new()).unwrap_or_else(|e| panic!("{e}"));
         assert!(table.is_empty() && matches!(bad[0].1, InstallError::Tampered { part_id: 7, .. }));
     }
@@ -501,10 +503,10 @@ mod tests {
         let p = small();
         let first = install(&store, &req(&a, &p), &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
         let bad = tmp.path().join("bad.stl");
-        std::fs::write(&bad, "solid x\nendsolid x\n").unwrap_or_default();
+        std::fs::write(&bad, "solid x\nendsolid x\n").expect("write the test fixture");
         assert!(install(&store, &req(&bad, &p), &mut |_| {}).is_err());
         let grasps = tmp.path().join("g.toml");
-        std::fs::write(&grasps, "[[grasp]]\nname = 1\n").unwrap_or_default();
+        std::fs::write(&grasps, "[[grasp]]\nname = 1\n").expect("write the test fixture");
         let r = InstallRequest { grasps: Some(&grasps), ..req(&a, &p) };
         assert!(matches!(install(&store, &r, &mut |_| {}), Err(InstallError::Grasps(_))));
         assert_eq!(read_manifest(store.dir()).unwrap_or_default().parts[&7], first);
@@ -519,12 +521,12 @@ mod tests {
         cube_stl(&a, 40.0);
         let (secret, public) = generate_key(&tmp.path().join("vendor")).unwrap_or_else(|e| panic!("{e}"));
         let keys = store.dir().join(TRUSTED_KEYS);
-        std::fs::create_dir_all(&keys).unwrap_or_default();
-        std::fs::copy(&public, keys.join("vendor.pub")).unwrap_or_default();
+        std::fs::create_dir_all(&keys).expect("write the test fixture");
+        std::fs::copy(&public, keys.join("vendor.pub")).expect("write the test fixture");
         let p = small();
         assert!(matches!(install(&store, &req(&a, &p), &mut |_| {}), Err(InstallError::Unsigned { .. })));
         let sig = tmp.path().join("a.sig");
-        std::fs::write(&sig, sign(&secret, &a, None).unwrap_or_default()).unwrap_or_default();
+        std::fs::write(&sig, sign(&secret, &a, None).expect("sign")).expect("write the test fixture");
         let r = InstallRequest { signature: Some(&sig), ..req(&a, &p) };
         let ok = install(&store, &r, &mut |_| {}).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(ok.signed_by.as_deref(), Some("vendor.pub"));

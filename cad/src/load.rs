@@ -11,7 +11,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use thiserror::Error;
-use zerobp_core::mesh::{MeshError, SizeLimits, TriMesh};
+use zerobp_core::geometry::mesh::{MeshError, SizeLimits, TriMesh};
 
 /// The length unit a mesh file is written in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -310,6 +310,37 @@ fn parse_obj(bytes: &[u8]) -> Result<Parsed, String> {
     Ok((vertices, triangles))
 }
 
+/// An ASCII PLY point cloud of `points` (x, y, z as float properties of
+/// the `vertex` element), written by the same PLY crate the loader reads
+/// with; e.g. the segments `zerobp estimate --export-segments` hands to
+/// peer methods.
+pub fn point_cloud_ply(points: &[[f32; 3]]) -> std::io::Result<Vec<u8>> {
+    use ply_rs_bw::ply::{
+        Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyDef, PropertyType, ScalarType,
+    };
+    let mut ply = Ply::<DefaultElement>::new();
+    ply.header.encoding = Encoding::Ascii;
+    let mut vertex = ElementDef::new("vertex".to_string());
+    for axis in ["x", "y", "z"] {
+        vertex.properties.add(PropertyDef::new(axis.to_string(), PropertyType::Scalar(ScalarType::Float)));
+    }
+    ply.header.elements.add(vertex);
+    let rows = points
+        .iter()
+        .map(|p| {
+            let mut e = DefaultElement::new();
+            for (axis, v) in ["x", "y", "z"].into_iter().zip(p) {
+                e.insert(axis.to_string(), Property::Float(*v));
+            }
+            e
+        })
+        .collect();
+    ply.payload.insert("vertex".to_string(), rows);
+    let mut out = Vec::new();
+    ply_rs_bw::writer::Writer::new().write_ply(&mut out, &mut ply)?;
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -452,5 +483,14 @@ mod tests {
         assert_eq!("MM".parse::<Units>(), Ok(Units::Millimetres));
         assert_eq!("inch".parse::<Units>(), Ok(Units::Inches));
         assert!("furlong".parse::<Units>().is_err());
+    }
+
+    #[test]
+    fn point_clouds_are_written_as_ascii_ply() {
+        let pts = [[1.5f32, -2.0, 300.25], [0.0, 4.0, 5.0], [7.0, 8.0, 9.0]];
+        let bytes = point_cloud_ply(&pts).expect("encode");
+        let text = String::from_utf8(bytes).expect("ascii");
+        assert!(text.starts_with("ply\nformat ascii 1.0") && text.contains("element vertex 3"), "{text}");
+        assert!(text.contains("300.25"), "{text}");
     }
 }

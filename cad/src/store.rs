@@ -22,9 +22,9 @@ use std::path::{Path, PathBuf};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use zerobp_core::mesh::{Aabb, SurfaceSamples, TriMesh};
-use zerobp_core::pyramid::{Pyramid, PyramidError, PyramidParams, build_pyramid};
-use zerobp_core::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
+use zerobp_core::geometry::mesh::{Aabb, SurfaceSamples, TriMesh};
+use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
+use zerobp_core::registration::pyramid::{Pyramid, PyramidError, PyramidParams, build_pyramid};
 
 use crate::load::{LoadError, Units, load_mesh_bytes, sha256_hex};
 
@@ -65,21 +65,10 @@ pub fn params_hash(params: &PrepareParams, units: Units) -> String {
     sha256_hex(&bytes)[..16].to_owned()
 }
 
-/// A learned (or handcrafted) descriptor set cached with the model, so the
-/// backbone runs once per CAD model, at install time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DescriptorBlock {
-    /// Which backend produced it (e.g. `fpfh`, `pac-int8`).
-    pub backend: String,
-    /// The backend's version or model hash: a mismatch means recompute.
-    pub backend_version: String,
-    /// Pyramid stage the rows belong to.
-    pub stage: u32,
-    pub rows: u32,
-    pub dim: u32,
-    /// `rows × dim`, row-major.
-    pub data: Vec<f32>,
-}
+/// The descriptor blocks cached with a model are plain data of the core
+/// (`zerobp_core::registration::pac::DescriptorBlock`), so backends need not depend on
+/// the store.
+pub use zerobp_core::registration::pac::DescriptorBlock;
 
 /// What an artifact was made from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -114,7 +103,7 @@ pub struct ModelBody {
 
 impl ModelBody {
     /// The mesh again (validated when the artifact was written).
-    pub fn mesh(&self) -> Result<TriMesh, zerobp_core::mesh::MeshError> {
+    pub fn mesh(&self) -> Result<TriMesh, zerobp_core::geometry::mesh::MeshError> {
         TriMesh::try_new(self.vertices.clone(), self.triangles.clone())
     }
 }
@@ -183,14 +172,16 @@ pub fn prepare_body(mesh: &TriMesh, params: &PrepareParams) -> Result<ModelBody,
     // The handcrafted backend's CAD-side descriptors, so loading a model
     // for registration does not recompute them.
     let mut descriptors = Vec::new();
-    let pac_params = zerobp_core::pac::PacParams::default();
-    let fpfh = zerobp_core::pac::FpfhBackend;
-    if let Ok(m) = zerobp_core::pac::PacModel::new(&samples.points, &samples.normals, diameter_m, &fpfh, &pac_params) {
+    let pac_params = zerobp_core::registration::pac::PacParams::default();
+    let fpfh = zerobp_core::registration::pac::FpfhBackend;
+    if let Ok(m) =
+        zerobp_core::registration::pac::PacModel::new(&samples.points, &samples.normals, diameter_m, &fpfh, &pac_params)
+    {
         let rows = m.descriptors();
         let dim = rows.first().map_or(0, Vec::len);
         descriptors.push(DescriptorBlock {
             backend: "fpfh".into(),
-            backend_version: zerobp_core::pac::fpfh_cache_version(&pac_params),
+            backend_version: zerobp_core::registration::pac::fpfh_cache_version(&pac_params),
             stage: 0,
             rows: rows.len() as u32,
             dim: dim as u32,

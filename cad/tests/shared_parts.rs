@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
 use zerobp_cad::load::{MeshFormat, Units, load_mesh, load_mesh_bytes};
-use zerobp_core::mesh::{SizeLimits, TriMesh};
-use zerobp_core::symmetry::{SymmetryParams, detect_symmetries};
+use zerobp_core::geometry::mesh::{SizeLimits, TriMesh};
+use zerobp_core::geometry::symmetry::{SymmetryParams, detect_symmetries};
 
 fn parts_dir() -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts");

@@ -15,7 +15,7 @@ use std::fmt::Write as _;
 use nalgebra::{Matrix3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use zerobp_core::transform::{MM_PER_M, Rigid3, project_to_so3};
+use zerobp_core::geometry::transform::{MM_PER_M, Rigid3, project_to_so3};
 
 use crate::handeye::{HandEyeMode, HandEyeSolution, PosePair};
 
@@ -228,11 +228,29 @@ pub fn parse_hand_eye_toml(text: &str) -> Result<(HandEyeMode, Rigid3), Calibrat
     Ok((f.mode, pose.to_rigid(expected)?))
 }
 
+/// Reads any hand-eye file the daemon accepts: as [`hand_eye_toml`] writes
+/// it (with `mode`), or written by hand without a mode — a
+/// `[base_from_camera]` table, or `translation_mm` and a rotation at the top
+/// level — which is eye-to-hand. This is the one reader of the format.
+pub fn parse_hand_eye_file(text: &str) -> Result<(HandEyeMode, Rigid3), CalibrationFileError> {
+    let table: toml::Table = toml::from_str(text).map_err(|e| CalibrationFileError::Syntax(e.to_string()))?;
+    if table.contains_key("mode") {
+        return parse_hand_eye_toml(text);
+    }
+    let inner = table.get("base_from_camera").cloned().unwrap_or(toml::Value::Table(table));
+    let pose: PoseMm = inner.try_into().map_err(|e: toml::de::Error| {
+        CalibrationFileError::Syntax(format!(
+            "expected translation_mm = [x, y, z] and quaternion_wxyz = [w, x, y, z] (or rotation_row_major): {e}"
+        ))
+    })?;
+    Ok((HandEyeMode::EyeToHand, pose.to_rigid("base_from_camera")?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::handeye::{HandEyeParams, calibrate_hand_eye};
-    use zerobp_core::transform::{rotation_error, translation_error};
+    use zerobp_core::geometry::transform::{rotation_error, translation_error};
 
     fn rigid(w: [f64; 3], t: [f64; 3]) -> Rigid3 {
         Rigid3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_scaled_axis(Vector3::from(w)))

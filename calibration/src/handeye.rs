@@ -36,7 +36,7 @@
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use zerobp_core::transform::{MM_PER_M, Rigid3, project_to_so3};
+use zerobp_core::geometry::transform::{MM_PER_M, Rigid3, project_to_so3};
 
 /// Which way the camera is mounted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -441,8 +441,8 @@ fn refine(loops: &[(Rigid3, Rigid3)], x0: Rigid3, y0: Rigid3, params: &HandEyePa
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use zerobp_core::geometry::transform::{rotation_error, translation_error};
     use zerobp_core::rng::SplitMix64;
-    use zerobp_core::transform::{rotation_error, translation_error};
 
     fn rigid(w: [f64; 3], t: [f64; 3]) -> Rigid3 {
         Rigid3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_scaled_axis(Vector3::from(w)))

@@ -1,7 +1,8 @@
 //! Vendor intrinsics formats parsed from text into the one [`Intrinsics`].
 //!
-//! The decision: parse the two YAML dialects by hand rather than pull in a
-//! YAML crate. ROBI's files are flat `key: value` lines, and OpenCV's
+//! The decision: parse OpenCV's YAML dialect by hand rather than pull in a
+//! YAML crate (ROBI's flat `key: value` camera files are read by the one
+//! parser in `zerobp_bop::robi`, which names the file). OpenCV's
 //! FileStorage YAML uses a private tag (`!!opencv-matrix`) that generic YAML
 //! parsers reject or mangle; what we need from it is a handful of numbers,
 //! and a hand parser can name the line of every problem. Distortion
@@ -12,7 +13,7 @@
 use std::collections::BTreeMap;
 
 use thiserror::Error;
-use zerobp_core::camera::{Intrinsics, IntrinsicsError};
+use zerobp_core::geometry::camera::{Intrinsics, IntrinsicsError};
 
 /// Why an intrinsics text could not be read.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -28,14 +29,6 @@ pub enum IntrinsicsFormatError {
     Invalid(#[from] IntrinsicsError),
 }
 
-/// A ROBI depth camera (`cam/<Sensor>_DEPTH.yml`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RobiCameraYml {
-    pub intrinsics: Intrinsics,
-    /// Depth PNG value × `depth_unit` = mm.
-    pub depth_unit: f64,
-}
-
 /// An OpenCV camera calibration (`camera_matrix`, `distortion_coefficients`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct OpenCvCamera {
@@ -49,45 +42,6 @@ impl OpenCvCamera {
     pub fn is_distorted(&self) -> bool {
         self.distortion.iter().any(|&d| d != 0.0)
     }
-}
-
-/// Parses ROBI's flat `key: value` camera file (`#` comments, OpenCV
-/// headers and `[…]` lists ignored): `width`, `height`, `fx`, `fy`, `cx`,
-/// `cy`, `depth_unit`.
-pub fn parse_robi_yml(text: &str) -> Result<RobiCameraYml, IntrinsicsFormatError> {
-    let mut values: BTreeMap<&str, (usize, f64)> = BTreeMap::new();
-    for (i, raw) in text.lines().enumerate() {
-        let line = raw.split('#').next().unwrap_or("").trim();
-        if line.is_empty() || line.starts_with('%') || line == "---" {
-            continue;
-        }
-        let syntax = |detail: String| IntrinsicsFormatError::Syntax { line: i + 1, detail };
-        let (key, value) = line.split_once(':').ok_or_else(|| syntax(format!("'{line}' is not 'key: value'")))?;
-        let (key, value) = (key.trim(), value.trim());
-        if value.starts_with('[') {
-            continue;
-        }
-        let v: f64 = value.parse().map_err(|_| syntax(format!("{key}: '{value}' is not a number")))?;
-        if values.insert(key, (i + 1, v)).is_some() {
-            return Err(syntax(format!("{key} is given twice")));
-        }
-    }
-    const HINT: &str = "a ROBI camera file has depth_unit, width, height, fx, fy, cx, cy";
-    let get = |key: &str| {
-        values.get(key).copied().ok_or_else(|| IntrinsicsFormatError::Missing { key: key.into(), hint: HINT })
-    };
-    let size = |key: &str| pixel_count(key, get(key)?);
-    let (_, depth_unit) = get("depth_unit")?;
-    let (line, _) = get("depth_unit")?;
-    if !(depth_unit.is_finite() && depth_unit > 0.0) {
-        return Err(IntrinsicsFormatError::Syntax {
-            line,
-            detail: format!("depth_unit must be positive, got {depth_unit}"),
-        });
-    }
-    let intrinsics =
-        Intrinsics::try_new(size("width")?, size("height")?, get("fx")?.1, get("fy")?.1, get("cx")?.1, get("cy")?.1)?;
-    Ok(RobiCameraYml { intrinsics, depth_unit })
 }
 
 fn pixel_count(key: &str, (line, v): (usize, f64)) -> Result<u32, IntrinsicsFormatError> {
@@ -259,28 +213,11 @@ fn opencv_entries(text: &str) -> Result<BTreeMap<String, Entry>, IntrinsicsForma
 mod tests {
     use super::*;
 
-    const ROBI: &str = "depth_unit: 0.03125\nwidth: 1280\nheight: 1024\nfx: 1083.097046\nfy: 1083.097046\n\
-                        cx: 379.326874\ncy: 509.437195\nbaseline: 101.1839\ndisparity_shift: 0";
-
     const OPENCV: &str = "%YAML:1.0\n---\ncalibration_time: \"Sun 13 Dec 2026\"\nimage_width: 1280\n\
         image_height: 1024\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n\
         \x20  data: [ 1.0830970000000000e+03, 0., 640., 0.,\n       1083.097, 512., 0., 0., 1. ]\n\
         distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ 0., 0., 0., 0., 0. ]\n\
         avg_reprojection_error: 0.21\n";
-
-    #[test]
-    fn robi_yml() {
-        let c = parse_robi_yml(ROBI).expect("parse");
-        assert_eq!(c.intrinsics.width, 1280);
-        assert!((c.intrinsics.fx - 1083.097046).abs() < 1e-9 && (c.intrinsics.cy - 509.437195).abs() < 1e-9);
-        assert_eq!(c.depth_unit, 0.03125);
-        let e = parse_robi_yml(&ROBI.replace("fx: 1083.097046", "fx: fast")).expect_err("bad");
-        assert_eq!(e.to_string(), "line 4: fx: 'fast' is not a number");
-        let e = parse_robi_yml(&ROBI.replace("cy: 509.437195", "")).expect_err("missing");
-        assert!(e.to_string().contains("no 'cy'"), "{e}");
-        let e = parse_robi_yml(&ROBI.replace("fy: 1083.097046", "fy: -1")).expect_err("negative");
-        assert!(matches!(e, IntrinsicsFormatError::Invalid(IntrinsicsError::BadFocal { .. })), "{e}");
-    }
 
     #[test]
     fn opencv_yml() {

@@ -46,11 +46,11 @@ use nalgebra::{Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::bin::BinBox;
-use crate::cloud::{farthest_point_sample, pca_normal};
-use crate::spatial::KdTree3;
-use crate::symmetry::{Symmetries, rotation_about};
-use crate::transform::Rigid3;
+use crate::frame::bin::BinBox;
+use crate::geometry::cloud::{farthest_point_sample, pca_normal};
+use crate::geometry::spatial::KdTree3;
+use crate::geometry::symmetry::{Symmetries, rotation_about};
+use crate::geometry::transform::Rigid3;
 
 /// Why a gripper, grasp or grasp set is invalid.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -800,9 +800,12 @@ fn check_pose(
     Ok(GraspCheck { clearance_m, height_m: tcp.z, tilt_rad })
 }
 
-/// Why nothing can be picked.
+/// The grasp test that rejected most grasps: why nothing can be picked
+/// among the candidates. (On the wire this is one reason,
+/// `zerobp_protocol::NoPickReason::NoGrasp`, or `NoPose` without
+/// candidates; the protocol owns the wire's reasons and their codes.)
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum NoPickReason {
+pub enum GraspHurdle {
     /// No pose candidates at all (empty bin, nothing recognised).
     NoCandidates,
     /// Candidates exist but their models have no grasps for this gripper.
@@ -819,27 +822,12 @@ pub enum NoPickReason {
     SceneCollision,
 }
 
-impl NoPickReason {
-    /// A stable code for the PLC wire.
-    pub fn code(self) -> u8 {
-        match self {
-            NoPickReason::NoCandidates => 1,
-            NoPickReason::NoGrasps => 2,
-            NoPickReason::OutsideBin => 3,
-            NoPickReason::TooTilted => 4,
-            NoPickReason::OutOfReach => 5,
-            NoPickReason::WallCollision => 6,
-            NoPickReason::SceneCollision => 7,
-        }
-    }
-}
-
 /// No pickable grasp: the dominant reason (the hurdle that rejected the
 /// most grasps; ties go to the later hurdle) and all the counts.
 #[derive(Debug, Clone, Copy, PartialEq, Error, Serialize, Deserialize)]
 #[error("no pick ({reason:?}): {considered} grasps considered: {rejections}")]
 pub struct NoPick {
-    pub reason: NoPickReason,
+    pub reason: GraspHurdle,
     pub considered: usize,
     pub rejections: RejectionCounts,
 }
@@ -891,7 +879,7 @@ pub fn choose_grasp(
 ) -> Result<PickChoice, NoPick> {
     let mut rejections = RejectionCounts::default();
     if candidates.is_empty() {
-        return Err(NoPick { reason: NoPickReason::NoCandidates, considered: 0, rejections });
+        return Err(NoPick { reason: GraspHurdle::NoCandidates, considered: 0, rejections });
     }
     let bin_from_camera = scene.bin.camera_from_bin.inverse();
     let iz = scene.bin.inner_m[2];
@@ -981,14 +969,14 @@ pub fn choose_grasp(
     })
 }
 
-fn dominant_reason(r: &RejectionCounts) -> NoPickReason {
+fn dominant_reason(r: &RejectionCounts) -> GraspHurdle {
     let ordered = [
-        (r.no_grasps, NoPickReason::NoGrasps),
-        (r.outside_bin, NoPickReason::OutsideBin),
-        (r.too_tilted, NoPickReason::TooTilted),
-        (r.out_of_reach, NoPickReason::OutOfReach),
-        (r.wall_collision, NoPickReason::WallCollision),
-        (r.scene_collision, NoPickReason::SceneCollision),
+        (r.no_grasps, GraspHurdle::NoGrasps),
+        (r.outside_bin, GraspHurdle::OutsideBin),
+        (r.too_tilted, GraspHurdle::TooTilted),
+        (r.out_of_reach, GraspHurdle::OutOfReach),
+        (r.wall_collision, GraspHurdle::WallCollision),
+        (r.scene_collision, GraspHurdle::SceneCollision),
     ];
     let mut best = ordered[0];
     for o in ordered {
@@ -1086,8 +1074,8 @@ fn canonical_roll(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::TriMesh;
-    use crate::symmetry::ContinuousSymmetry;
+    use crate::geometry::mesh::TriMesh;
+    use crate::geometry::symmetry::ContinuousSymmetry;
     use proptest::prelude::*;
 
     /// A 60×40×20 mm block, origin at its centre.
@@ -1241,8 +1229,7 @@ mod tests {
 
         let only_x = pick_model(std::slice::from_ref(&across_x));
         let e = choose_grasp(&candidates, &only_x, &jaw(), &scene, &params).expect_err("the finger hits the wall");
-        assert_eq!(e.reason, NoPickReason::WallCollision);
-        assert_eq!(e.reason.code(), 6);
+        assert_eq!(e.reason, GraspHurdle::WallCollision);
         assert_eq!(e.rejections.wall_collision, 1);
         assert!(e.to_string().contains("1 against the walls"), "{e}");
 
@@ -1294,13 +1281,13 @@ mod tests {
         let candidates = [PoseCandidate { model_id: 1, camera_from_model: lying_free, score: 0.8 }];
         let params = PickParams { max_reach_m: Some(0.01), ..PickParams::default() };
         let e = choose_grasp(&candidates, &models, &Gripper::default_suction(), &scene, &params).expect_err("far");
-        assert_eq!(e.reason, NoPickReason::OutOfReach);
+        assert_eq!(e.reason, GraspHurdle::OutOfReach);
 
         let e = choose_grasp(&[], &models, &Gripper::default_suction(), &scene, &params).expect_err("empty");
-        assert_eq!(e.reason, NoPickReason::NoCandidates);
+        assert_eq!(e.reason, GraspHurdle::NoCandidates);
         // Grasps for another gripper do not apply.
         let e = choose_grasp(&candidates, &models, &jaw(), &scene, &PickParams::default()).expect_err("no grasp");
-        assert_eq!(e.reason, NoPickReason::NoGrasps);
+        assert_eq!(e.reason, GraspHurdle::NoGrasps);
     }
 
     #[test]

@@ -14,44 +14,22 @@
 //! side, `scene_*` for the camera side; degenerate geometry is an `Err`,
 //! never a NaN; randomness only through a caller-supplied seed.
 //!
+//! The modules read like the data flow of a cycle:
+//!
 //! | module | what |
 //! |---|---|
-//! | [`bin`] | bin localisation: floor, inner rectangle, ROI |
-//! | [`camera`] | pinhole intrinsics, projection |
-//! | [`transform`] | rigid transforms, the BOP mm boundary |
-//! | [`verify`] | pose verification against depth, duplicate suppression |
-//! | [`wsvd`] | weighted Kabsch/SVD |
-//! | [`spatial`] | k-nearest and radius search |
-//! | [`cloud`] | voxel subsampling, PCA normals, farthest-point sampling |
-//! | [`depth`] | depth frames, organised back-projection, image normals |
-//! | [`fpfh`] | FPFH descriptors (the handcrafted backend) |
-//! | [`icp`] | point-to-plane ICP with robust kernels |
-//! | [`mesh`] | validated triangle meshes, diameter, surface sampling |
-//! | [`segment`] | zero-shot instance segmentation of the depth image |
-//! | [`symmetry`] | discrete and continuous rotational symmetries |
-//! | [`pac`] | PAC registration: superpoints, position-aware refinement, hypotheses, ICP |
-//! | [`plane`] | plane fit and seeded RANSAC |
-//! | [`pyramid`] | KPConv voxel pyramid with padded neighbour lists |
-//! | [`metrics`] | ADD / ADD-S, BOP greedy matching, recall and pick precision |
+//! | [`geometry`] | [`transform`](geometry::transform) rigid transforms and the BOP mm boundary, [`camera`](geometry::camera) pinhole intrinsics, [`spatial`](geometry::spatial) k-nearest and radius search, [`cloud`](geometry::cloud) voxel subsampling, PCA normals, farthest-point sampling, [`wsvd`](geometry::wsvd) weighted Kabsch/SVD, [`plane`](geometry::plane) plane fit and seeded RANSAC, [`mesh`](geometry::mesh) validated triangle meshes, diameter, surface sampling, [`symmetry`](geometry::symmetry) discrete and continuous rotational symmetries |
+//! | [`frame`] | [`depth`](frame::depth) depth frames, organised back-projection, image normals → [`bin`](frame::bin) bin localisation: floor, inner rectangle, ROI → [`segment`](frame::segment) zero-shot instance segmentation → [`verify`](frame::verify) pose verification against depth, duplicate suppression |
+//! | [`registration`] | [`pac`](registration::pac) PAC: the registration seam, the shared steps, superpoints, position-aware refinement, hypotheses, ICP starts; [`fpfh`](registration::fpfh) the handcrafted descriptors; [`pyramid`](registration::pyramid) KPConv voxel pyramid with padded neighbour lists (the learned backend); [`icp`](registration::icp) point-to-plane ICP with robust kernels |
+//! | [`grasp`] | the best pickable grasp of a cycle, or NoPick with the hurdles counted |
+//! | [`metrics`] | evaluation: ADD / ADD-S, BOP greedy matching, recall and pick precision |
+//! | [`rng`] | the seeded generator every random choice goes through |
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
 
-pub mod bin;
-pub mod camera;
-pub mod cloud;
-pub mod depth;
-pub mod fpfh;
+pub mod frame;
+pub mod geometry;
 pub mod grasp;
-pub mod icp;
-pub mod mesh;
 pub mod metrics;
-pub mod pac;
-pub mod plane;
-pub mod pyramid;
+pub mod registration;
 pub mod rng;
-pub mod segment;
-pub mod spatial;
-pub mod symmetry;
-pub mod transform;
-pub mod verify;
-pub mod wsvd;

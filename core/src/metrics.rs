@@ -37,8 +37,8 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::spatial::KdTree3;
-use crate::transform::Rigid3;
+use crate::geometry::spatial::KdTree3;
+use crate::geometry::transform::Rigid3;
 
 /// Why an evaluation cannot be run.
 #[derive(Debug, Error, Clone, PartialEq)]

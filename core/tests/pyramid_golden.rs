@@ -5,7 +5,7 @@
 //! The file is compiled in (no file IO), so the test also runs under qemu.
 
 use nalgebra::Point3;
-use zerobp_core::pyramid::{PaddedIndices, PyramidParams, build_pyramid};
+use zerobp_core::registration::pyramid::{PaddedIndices, PyramidParams, build_pyramid};
 
 const GOLDEN: &str = include_str!("../../models/golden/pyramid_golden.txt");
 

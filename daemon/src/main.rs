@@ -7,28 +7,12 @@
 //! library errors into one `anyhow` chain per failure, printed once, with the
 //! file or setting that caused it and what to do about it.
 
-mod bench;
-mod bench_learned;
-mod cad;
-mod calibrate;
-mod camera;
-mod can_link;
-mod config;
-mod cycle;
-mod demo;
-mod estimate;
-mod eval;
-mod link;
-mod notify;
-mod pick_eval;
-mod pipeline;
-mod plc;
-mod run;
-mod segment;
-mod synth;
-mod worker;
+mod cli;
+mod overlay;
+mod parts;
+mod paths;
+mod serve;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -49,94 +33,42 @@ struct Cli {
 enum Command {
     /// Prepare, inspect and list CAD models in the model store.
     #[command(subcommand)]
-    Cad(cad::CadCommand),
+    Cad(cli::cad::CadCommand),
     /// Calibrate the camera to the robot: hand-eye (AX = XB) from pose
     /// pairs, eye-to-hand or eye-in-hand.
     #[command(subcommand)]
-    Calibrate(calibrate::CalibrateCommand),
+    Calibrate(cli::calibrate::CalibrateCommand),
     /// Run the micro-benchmarks of the geometry core and the model store and
     /// print a table with ratios against baselines measured in this process.
-    Bench(bench::BenchArgs),
+    Bench(cli::bench::BenchArgs),
     /// Score a BOP result CSV against a BOP dataset's (or ROBI's) ground
     /// truth: recall per part (top layer and all instances), pick precision,
     /// time per image.
-    Eval(eval::EvalArgs),
+    Eval(cli::eval::EvalArgs),
     /// Write a BOP-format dataset of synthetic bin-picking scenes: physics
     /// piles of CAD or procedural parts, ray-cast depth with a
     /// structured-light noise model, masks and ground truth.
-    Synth(synth::SynthArgs),
+    Synth(cli::synth::SynthArgs),
     /// Localise the bin and segment the parts in every frame of a BOP
     /// dataset; score the segments against the visible masks.
-    Segment(segment::SegmentArgs),
+    Segment(cli::segment::SegmentArgs),
     /// Estimate 6D poses zero-shot from the CAD models in every frame of a
     /// BOP dataset: bin, segmentation, PAC registration, verification; a BOP
     /// result CSV and overlay pictures.
-    Estimate(estimate::EstimateArgs),
+    Estimate(cli::estimate::EstimateArgs),
     /// Serve the PLC: trigger → capture → poses → grasp → reply, with
     /// heartbeats and the systemd watchdog (run by systemd/zerobp.service).
-    Daemon(run::DaemonArgs),
+    Daemon(serve::run::DaemonArgs),
     /// The whole daemon loop on a simulated bin with an in-process PLC, no
     /// hardware: prints each cycle and writes overlay pictures.
-    Demo(demo::DemoArgs),
+    Demo(cli::demo::DemoArgs),
     /// The PLC's side of the protocol over a serial port, for bring-up:
     /// sends heartbeats and triggers, prints each result.
-    Plc(plc::PlcArgs),
+    Plc(cli::plc::PlcArgs),
     /// Grasp success proxy on a BOP dataset of bins: the grasp chosen from
     /// a result CSV must be on a correctly posed part and collision-free in
     /// the ground truth (bin frame as the robot base).
-    PickEval(pick_eval::PickEvalArgs),
-}
-
-/// The model store directory: `--store`, else `$ZEROBP_STORE`, else the
-/// systemd `StateDirectory`, else `$XDG_DATA_HOME/zerobp/models`, else
-/// `~/.local/share/zerobp/models`.
-pub fn resolve_store(explicit: Option<PathBuf>) -> PathBuf {
-    if let Some(p) = explicit {
-        return p;
-    }
-    if let Some(state) = std::env::var_os("STATE_DIRECTORY") {
-        // systemd may pass several, colon-separated: the first is ours.
-        if let Some(first) = state.to_string_lossy().split(':').next().filter(|s| !s.is_empty()) {
-            return PathBuf::from(first).join("models");
-        }
-    }
-    if let Some(xdg) = std::env::var_os("XDG_DATA_HOME").filter(|s| !s.is_empty()) {
-        return PathBuf::from(xdg).join("zerobp/models");
-    }
-    if let Some(home) = std::env::var_os("HOME").filter(|s| !s.is_empty()) {
-        return PathBuf::from(home).join(".local/share/zerobp/models");
-    }
-    PathBuf::from("zerobp-models")
-}
-
-/// Where the shared development parts are in a checkout:
-/// `../shared/data/parts` beside the repository.
-pub fn default_parts_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts")
-}
-
-/// The shared development parts under `dir`, sorted: ITODD then Siléane.
-pub fn shared_parts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
-    use anyhow::Context;
-    let mut parts = Vec::new();
-    for sub in ["itodd", "sileane"] {
-        let d = dir.join(sub);
-        let mut v: Vec<PathBuf> = std::fs::read_dir(&d)
-            .with_context(|| {
-                format!(
-                    "cannot read the shared parts in {} (expected itodd/ and sileane/ under {})",
-                    d.display(),
-                    dir.display()
-                )
-            })?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|e| e == "stl"))
-            .collect();
-        v.sort();
-        parts.extend(v);
-    }
-    Ok(parts)
+    PickEval(cli::pick_eval::PickEvalArgs),
 }
 
 fn init_logging(filter: &str) {
@@ -160,17 +92,17 @@ fn main() -> ExitCode {
     let quiet_demo = matches!(cli.command, Command::Demo(_)) && cli.log == "info";
     init_logging(if quiet_demo { "warn" } else { &cli.log });
     let result = match cli.command {
-        Command::Cad(c) => cad::run(c),
-        Command::Calibrate(c) => calibrate::run(&c),
-        Command::Bench(b) => bench::run(&b),
-        Command::Eval(e) => eval::run(&e),
-        Command::Synth(s) => synth::run(&s),
-        Command::Segment(s) => segment::run(&s),
-        Command::Estimate(e) => estimate::run(&e),
-        Command::Daemon(d) => run::run(&d),
-        Command::Demo(d) => demo::run(&d),
-        Command::Plc(p) => plc::run(&p),
-        Command::PickEval(p) => pick_eval::run(&p),
+        Command::Cad(c) => cli::cad::run(c),
+        Command::Calibrate(c) => cli::calibrate::run(&c),
+        Command::Bench(b) => cli::bench::run(&b),
+        Command::Eval(e) => cli::eval::run(&e),
+        Command::Synth(s) => cli::synth::run(&s),
+        Command::Segment(s) => cli::segment::run(&s),
+        Command::Estimate(e) => cli::estimate::run(&e),
+        Command::Daemon(d) => serve::run::run(&d),
+        Command::Demo(d) => cli::demo::run(&d),
+        Command::Plc(p) => cli::plc::run(&p),
+        Command::PickEval(p) => cli::pick_eval::run(&p),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

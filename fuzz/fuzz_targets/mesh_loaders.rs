@@ -13,7 +13,7 @@ use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
 use zerobp_cad::load::{Units, load_mesh_bytes};
-use zerobp_core::mesh::{SizeLimits, TriMesh};
+use zerobp_core::geometry::mesh::{SizeLimits, TriMesh};
 
 const EXTENSIONS: [&str; 6] = ["stl", "ply", "obj", "STL", "mesh", ""];
 const UNITS: [Units; 4] = [Units::Millimetres, Units::Centimetres, Units::Metres, Units::Inches];

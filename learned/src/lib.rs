@@ -5,15 +5,15 @@
 //! (`models/IO.md`) are dense and fixed-shape — the KPConv backbone, each
 //! position-aware cross-attention layer, the fine embedding — and
 //! everything whose shape depends on the data stays here in Rust: the voxel
-//! pyramid (`zerobp_core::pyramid`, the very code Python mirrors bit for
+//! pyramid (`zerobp_core::registration::pyramid`, the very code Python mirrors bit for
 //! bit), padding to the fixed row counts with the pad index rewritten to the
 //! fixed size, normals, top-K pairs, weighted SVD, the alternate refinement
 //! that recomputes every layer's directions from the previous layer's pose,
 //! patches, hypothesis-and-verify and ICP. So the graphs need no top-k,
 //! SVD, loops or dynamic shapes, the same graph runs under fp32 or int8 by
 //! swapping files, and the geometry is shared with the handcrafted FPFH
-//! backend of `zerobp_core::pac` — [`register()`] has the same shape as
-//! `zerobp_core::pac::register` and returns its `PacResult`, so the daemon
+//! backend of `zerobp_core::registration::pac` — [`register()`] has the same shape as
+//! `zerobp_core::registration::pac::register` and returns its `PacResult`, so the daemon
 //! picks a backend with one enum.
 //!
 //! The second decision is that ONNX Runtime is a *run-time* dependency,
@@ -40,5 +40,5 @@ pub mod runtime;
 
 pub use graphs::{GraphError, Input, PacGraphs, SessionOptions};
 pub use manifest::{DEFAULT_MANIFEST, Manifest, ManifestError, Precision};
-pub use register::{LearnedError, LearnedModel, LearnedParams, register};
+pub use register::{LearnedError, LearnedModel, LearnedParams, LearnedRegistrar, register};
 pub use runtime::{INSTALL_LIBRARY, RuntimeError, VENV_LIBRARY, init_runtime, locate_library};

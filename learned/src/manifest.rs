@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use thiserror::Error;
-use zerobp_core::pyramid::PyramidParams;
+use zerobp_core::registration::pyramid::PyramidParams;
 
 /// Default manifest path, relative to the repository root.
 pub const DEFAULT_MANIFEST: &str = "models/manifest.json";

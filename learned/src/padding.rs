@@ -3,7 +3,7 @@
 
 use nalgebra::{Point3, Vector3};
 use thiserror::Error;
-use zerobp_core::pyramid::{PaddedIndices, Pyramid};
+use zerobp_core::registration::pyramid::{PaddedIndices, Pyramid};
 
 use crate::graphs::Input;
 

@@ -5,14 +5,16 @@ use std::time::Instant;
 
 use nalgebra::{Point3, Vector3};
 use thiserror::Error;
-use zerobp_cad::store::DescriptorBlock;
-use zerobp_core::cloud::{normals_pca, voxel_subsample};
-use zerobp_core::pac::{PacResult, RefineModel, refine_hypotheses};
-use zerobp_core::pyramid::{Pyramid, PyramidError, build_pyramid};
+use zerobp_core::geometry::cloud::{normals_pca, voxel_subsample};
+use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::registration::pac::DescriptorBlock;
+use zerobp_core::registration::pac::{
+    PacResult, RefineModel, Registrar, RegistrationError, cosine, directions, dot, patch_hypothesis, refine_hypotheses,
+    solve_pairs, top_pairs,
+};
+use zerobp_core::registration::pyramid::{Pyramid, PyramidError, build_pyramid};
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::spatial::KdTree3;
-use zerobp_core::transform::Rigid3;
-use zerobp_core::wsvd::wsvd;
 
 use crate::graphs::{GraphError, Input, PacGraphs};
 use crate::manifest::Precision;
@@ -331,58 +333,14 @@ fn features_from_blocks(
     })
 }
 
-/// Cosine block `ns × no` of row-major descriptor matrices of width `dim`.
-fn cosine(a: &[f32], na: usize, b: &[f32], nb: usize, dim: usize) -> Vec<f32> {
-    let mut out = vec![0f32; na * nb];
-    for i in 0..na {
-        let ra = &a[i * dim..(i + 1) * dim];
-        for j in 0..nb {
-            let rb = &b[j * dim..(j + 1) * dim];
-            out[i * nb + j] = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
-        }
-    }
-    out
-}
-
-/// The `k` largest entries of a row-major `rows × cols` matrix, best first.
-fn top_pairs(sim: &[f32], cols: usize, k: usize) -> Vec<(usize, usize, f32)> {
-    let mut all: Vec<(usize, usize, f32)> =
-        sim.iter().enumerate().map(|(n, &s)| (n / cols.max(1), n % cols.max(1), s)).collect();
-    let k = k.min(all.len());
-    if k == 0 {
-        return Vec::new();
-    }
-    all.select_nth_unstable_by(k - 1, |a, b| b.2.total_cmp(&a.2));
-    all.truncate(k);
-    all.sort_by(|a, b| b.2.total_cmp(&a.2).then(a.0.cmp(&b.0)).then(a.1.cmp(&b.1)));
-    all
-}
-
-/// Weighted SVD with weights max(s, 0), uniform if they all vanish (as training).
-fn solve(src: &[Point3<f64>], dst: &[Point3<f64>], w: &[f64]) -> Option<Rigid3> {
-    wsvd(src, dst, Some(w)).or_else(|_| wsvd(src, dst, None)).ok()
-}
-
 /// camera_from_centred from the top-K pairs of `sim` (scene rows × model columns).
-fn coarse_pose(
-    sim: &[f32],
-    scene2: &[Point3<f64>],
-    model2: &[Point3<f64>],
-    k: usize,
-) -> (Option<Rigid3>, Vec<(usize, usize, f32)>) {
-    let pairs = top_pairs(sim, model2.len(), k);
-    let src: Vec<Point3<f64>> = pairs.iter().map(|&(_, j, _)| model2[j]).collect();
-    let dst: Vec<Point3<f64>> = pairs.iter().map(|&(i, _, _)| scene2[i]).collect();
-    let w: Vec<f64> = pairs.iter().map(|&(_, _, s)| f64::from(s.max(0.0))).collect();
-    (solve(&src, &dst, &w), pairs)
+fn coarse_pose(sim: &[f32], scene2: &[Point3<f64>], model2: &[Point3<f64>], k: usize) -> Option<Rigid3> {
+    solve_pairs(&top_pairs(sim, model2.len(), k), scene2, model2)
 }
 
-/// v_s = normalize(p − t) and v_o = normalize(R q).
-fn directions(scene: &[Point3<f64>], model: &[Point3<f64>], pose: &Rigid3) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
-    let t = pose.translation.vector;
-    let vs = scene.iter().map(|p| (p.coords - t).try_normalize(1e-12).unwrap_or_else(Vector3::z)).collect();
-    let vo = model.iter().map(|q| (pose.rotation * q.coords).try_normalize(1e-12).unwrap_or_else(Vector3::z)).collect();
-    (vs, vo)
+/// The first `n` rows of width `dim` of a padded row-major matrix.
+fn rows(m: &[f32], n: usize, dim: usize) -> Vec<&[f32]> {
+    m.chunks(dim).take(n).collect()
 }
 
 /// The scene pyramid, on a random subset when the instance does not fit:
@@ -426,7 +384,7 @@ fn scene_pyramid(
 
 /// Registers the scene instance `scene_points` (camera frame, metres) to
 /// `model` with the learned network. Returns `camera_from_model`, as
-/// `zerobp_core::pac::register` does.
+/// `zerobp_core::registration::pac::register` does.
 pub fn register(
     model: &LearnedModel,
     scene_points: &[Point3<f64>],
@@ -471,8 +429,8 @@ pub fn register_report(
     // Initial pose from the cosine of desc_c, then the alternate refinement.
     let t2 = Instant::now();
     let to_model_frame = Rigid3::translation(-model.centre.x, -model.centre.y, -model.centre.z);
-    let sim0 = cosine(&scene.desc_c, ns2, &mf.desc_c, no2, D_COARSE);
-    let (mut pose, mut pairs) = coarse_pose(&sim0, &scene2, &model.points2, params.top_k);
+    let sim0 = cosine(&rows(&scene.desc_c, ns2, D_COARSE), &rows(&mf.desc_c, no2, D_COARSE));
+    let mut pose = coarse_pose(&sim0, &scene2, &model.points2, params.top_k);
     let mut coarse_poses: Vec<Rigid3> = pose.iter().map(|p| p * to_model_frame).collect();
     let (mut fs, mut fo) = (scene.feats_c.clone(), mf.feats_c.clone());
     let mut sim = sim0;
@@ -492,16 +450,14 @@ pub fn register_report(
         fo = take(&mut out, "feats_o_out", msz[2] * D_COARSE)?;
         let full = take(&mut out, "sim", ssz[2] * msz[2])?;
         sim = (0..ns2).flat_map(|i| full[i * msz[2]..i * msz[2] + no2].iter().copied()).collect();
-        let (next, next_pairs) = coarse_pose(&sim, &scene2, &model.points2, params.top_k);
+        let next = coarse_pose(&sim, &scene2, &model.points2, params.top_k);
         if next.is_some() {
             pose = next;
-            pairs = next_pairs;
         }
         coarse_poses.extend(pose.iter().map(|p| p * to_model_frame));
     }
     timings.pa_s = t2.elapsed().as_secs_f64();
     let Some(coarse) = pose else { return Err(LearnedError::NoHypothesis) };
-    let _ = pairs;
 
     // Fine level: hypotheses from the fine correspondences inside matched
     // patches, each step re-embedding with the best pose so far.
@@ -527,27 +483,10 @@ pub fn register_report(
         let desc_o = take(&mut out_o, "desc_f", msz[0] * D_FINE)?;
         let mut step: Vec<(Rigid3, usize)> = Vec::new();
         for &(i, j, _) in &top {
+            let similarity =
+                |a: usize, b: usize| dot(&desc_s[a * D_FINE..(a + 1) * D_FINE], &desc_o[b * D_FINE..(b + 1) * D_FINE]);
             let (ps, po) = (&scene_patches[i], &model.patches[j]);
-            if ps.len() < 3 || po.len() < 3 {
-                continue;
-            }
-            let mut src = Vec::with_capacity(ps.len());
-            let mut dst = Vec::with_capacity(ps.len());
-            let mut w = Vec::with_capacity(ps.len());
-            for &a in ps {
-                let ra = &desc_s[a * D_FINE..(a + 1) * D_FINE];
-                let (best, s) = po
-                    .iter()
-                    .map(|&b| {
-                        (b, ra.iter().zip(&desc_o[b * D_FINE..(b + 1) * D_FINE]).map(|(x, y)| x * y).sum::<f32>())
-                    })
-                    .max_by(|x, y| x.1.total_cmp(&y.1))
-                    .unwrap_or((po[0], 0.0));
-                src.push(model.points0[best]);
-                dst.push(scene0[a]);
-                w.push(f64::from(s.max(0.0)));
-            }
-            if let Some(h) = solve(&src, &dst, &w) {
+            if let Some(h) = patch_hypothesis(ps, po, &scene0, &model.points0, similarity) {
                 step.push((h, count(&h, thr)));
             }
         }
@@ -583,16 +522,42 @@ pub fn register_report(
     })
 }
 
+/// The learned network behind the registration seam: the shared sessions,
+/// one part's CAD side and the host settings.
+#[derive(Debug)]
+pub struct LearnedRegistrar {
+    pub graphs: std::sync::Arc<PacGraphs>,
+    pub model: LearnedModel,
+    pub params: LearnedParams,
+    name: String,
+}
+
+impl LearnedRegistrar {
+    pub fn new(graphs: std::sync::Arc<PacGraphs>, model: LearnedModel, params: LearnedParams) -> Self {
+        let name = backend_name(model.precision).to_string();
+        Self { graphs, model, params, name }
+    }
+}
+
+impl Registrar for LearnedRegistrar {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
+        Ok(register(&self.model, scene_points, &self.graphs, &self.params)?)
+    }
+
+    /// ONNX Runtime runs each graph on its own intra-op threads: one
+    /// registration at a time.
+    fn concurrent(&self) -> bool {
+        false
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn top_pairs_are_sorted_and_bounded() {
-        let sim = vec![0.1, 0.9, 0.5, 0.7];
-        assert_eq!(top_pairs(&sim, 2, 2), vec![(0, 1, 0.9), (1, 1, 0.7)]);
-        assert_eq!(top_pairs(&sim, 2, 10).len(), 4);
-    }
 
     #[test]
     fn patches_keep_the_nearest() {

@@ -6,8 +6,8 @@
 
 use nalgebra::{Point3, Vector3};
 use serde_json::Value;
-use zerobp_core::cloud::{normals_pca, voxel_subsample};
-use zerobp_core::pyramid::{PyramidParams, build_pyramid};
+use zerobp_core::geometry::cloud::{normals_pca, voxel_subsample};
+use zerobp_core::registration::pyramid::{PyramidParams, build_pyramid};
 use zerobp_learned::Input;
 use zerobp_learned::manifest::sha256_hex;
 use zerobp_learned::padding::{backbone_inputs, centre_of};

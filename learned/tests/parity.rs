@@ -234,17 +234,10 @@ fn int8_stays_close_to_fp32() {
 
 /// The camera-facing half of `mesh` at `camera_from_model`.
 fn view(
-    mesh: &zerobp_core::mesh::TriMesh,
-    camera_from_model: &zerobp_core::transform::Rigid3,
+    mesh: &zerobp_core::geometry::mesh::TriMesh,
+    camera_from_model: &zerobp_core::geometry::transform::Rigid3,
 ) -> Vec<nalgebra::Point3<f64>> {
-    let s = mesh.sample_surface(6000, 9);
-    s.points
-        .iter()
-        .zip(&s.normals)
-        .map(|(p, n)| (camera_from_model * p, camera_from_model.rotation * n))
-        .filter(|(p, n)| n.dot(&p.coords) < 0.0)
-        .map(|(p, _)| p)
-        .collect()
+    mesh.sample_surface(6000, 9).facing_camera(camera_from_model)
 }
 
 /// One expectation against every precision: the whole learned chain runs
@@ -254,8 +247,8 @@ fn view(
 #[test]
 fn registration_runs_end_to_end_at_every_precision() {
     use nalgebra::Vector3;
-    use zerobp_core::mesh::TriMesh;
-    use zerobp_core::transform::Rigid3;
+    use zerobp_core::geometry::mesh::TriMesh;
+    use zerobp_core::geometry::transform::Rigid3;
     use zerobp_learned::LearnedModel;
     use zerobp_learned::register::{LearnedParams, register_report};
 

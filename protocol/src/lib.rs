@@ -107,6 +107,18 @@ pub struct PoseMm {
     pub qz: f32,
 }
 
+impl PoseMm {
+    /// The wire's pose from a translation in metres and a unit quaternion
+    /// (w, x, y, z): millimetres, and the quaternion in one hemisphere
+    /// (w ≥ 0) so that equal rotations compare equal on the PLC.
+    pub fn from_metres(translation_m: [f64; 3], quaternion_wxyz: [f64; 4]) -> Self {
+        let [x, y, z] = translation_m.map(|v| v * 1000.0);
+        let s = if quaternion_wxyz[0] < 0.0 { -1.0 } else { 1.0 };
+        let [qw, qx, qy, qz] = quaternion_wxyz.map(|v| (s * v) as f32);
+        Self { x_mm: x as f32, y_mm: y as f32, z_mm: z as f32, qw, qx, qy, qz }
+    }
+}
+
 /// Outcome class of a cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Status {

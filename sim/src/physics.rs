@@ -14,9 +14,9 @@ use rapier3d::parry::transformation::vhacd::VHACDParameters;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use zerobp_core::mesh::TriMesh;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::transform::Rigid3;
 
 /// The bin, in its own frame: origin at the centre of the inner floor,
 /// z up, metres.

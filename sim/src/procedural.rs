@@ -14,9 +14,9 @@ use std::f64::consts::TAU;
 
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
-use zerobp_core::mesh::TriMesh;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::transform::Rigid3;
 
 /// The families of procedural parts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -372,7 +372,7 @@ pub fn generate_family(family: Family, seed: u64) -> ProceduralPart {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use zerobp_core::mesh::SizeLimits;
+    use zerobp_core::geometry::mesh::SizeLimits;
 
     #[test]
     fn every_family_makes_valid_plausible_parts() {
@@ -384,7 +384,7 @@ mod tests {
             assert!(!p.convex_pieces.is_empty());
             // The pieces cover the part: their bounding box contains the mesh's.
             let all: Vec<Point3<f64>> = p.convex_pieces.iter().flatten().copied().collect();
-            let pb = zerobp_core::mesh::Aabb::of(&all).expect("pieces");
+            let pb = zerobp_core::geometry::mesh::Aabb::of(&all).expect("pieces");
             let mb = p.mesh.aabb();
             assert!((pb.min - mb.min).max() < 1e-9 && (mb.max - pb.max).max() < 1e-9, "{:?} {seed}", p.family);
         }

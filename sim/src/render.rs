@@ -15,8 +15,8 @@ use rapier3d::parry::query::{Ray, RayCast};
 use rapier3d::parry::shape::{Cuboid, TriMesh as ParryTriMesh};
 use rapier3d::prelude::Vector;
 use zerobp_calibration::Intrinsics;
-use zerobp_core::mesh::TriMesh;
-use zerobp_core::transform::Rigid3;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::transform::Rigid3;
 
 use crate::physics::{BinSpec, to_pose};
 

@@ -4,9 +4,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use zerobp_calibration::Intrinsics;
-use zerobp_core::mesh::TriMesh;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::transform::Rigid3;
 
 use crate::noise::{SensorDepth, SensorNoise, apply_sensor, intensity_image};
 use crate::physics::{BinSpec, PartCollider, PhysicsError, PileParams, drop_pile};
@@ -219,7 +219,7 @@ mod tests {
             // Each valid visible pixel back-projects to the model surface.
             let model_from_camera = inst.camera_from_model.inverse();
             let samples = part.mesh.sample_surface(20_000, 1).points;
-            let tree = zerobp_core::spatial::KdTree3::new(&samples);
+            let tree = zerobp_core::geometry::spatial::KdTree3::new(&samples);
             for (i, _) in inst.mask_visib.iter().enumerate().filter(|(_, m)| **m > 0).step_by(7).take(40) {
                 let d = out.depth.depth[i];
                 if d == 0 {

@@ -3,8 +3,8 @@
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use zerobp_calibration::files::{pairs_json, parse_hand_eye_toml};
 use zerobp_calibration::handeye::{HandEyeMode, PosePair};
+use zerobp_core::geometry::transform::{Rigid3, rotation_error, translation_error};
 use zerobp_core::rng::SplitMix64;
-use zerobp_core::transform::{Rigid3, rotation_error, translation_error};
 
 use super::{run, text};
 

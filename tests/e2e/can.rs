@@ -8,8 +8,10 @@
 //! `vcan_check` (decodes the bus logs with the protocol crate's `CanCodec`,
 //! checks the PLC's JSON lines and the daemon's logs) after it.
 //!
-//! `daemon_and_plc_over_vcan_in_a_vm` runs the script when `ZEROBP_CAN_VM=1`
-//! (45-60 s under TCG on 2 busy cores), else says why it is skipped.
+//! `daemon_and_plc_over_vcan_in_a_vm` runs the script; it is `#[ignore]`d
+//! unless asked for (`ZEROBP_CAN_VM=1 cargo test -p zerobp-daemon --test e2e
+//! -- --ignored --exact can::daemon_and_plc_over_vcan_in_a_vm`, 45-60 s under
+//! TCG on 2 busy cores), as `.ci/run` does.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -30,25 +32,26 @@ const FD_TRIGGER: &str = "308##00C01000700000001000EDE96AD000000";
 const CLASSIC_SHORT: &str = "300#07";
 const FD_SHORT: &str = "308##00501";
 
-fn work() -> Option<PathBuf> {
-    match std::env::var_os("ZEROBP_CAN_WORK") {
-        Some(w) => Some(PathBuf::from(w)),
-        None => {
-            eprintln!("skipped: a half of tests/can-vm/daemon-can.sh, which sets ZEROBP_CAN_WORK");
-            None
-        }
-    }
+/// The work folder tests/can-vm/daemon-can.sh shares with its two host
+/// halves; run without it, they fail rather than pass having checked nothing.
+fn work() -> PathBuf {
+    PathBuf::from(std::env::var_os("ZEROBP_CAN_WORK").unwrap_or_else(|| {
+        panic!("a half of tests/can-vm/daemon-can.sh: run that script (it sets ZEROBP_CAN_WORK), not this test alone")
+    }))
 }
 
+/// Ignored by default (this kernel has no CAN: the test needs the VM of
+/// tests/can-vm, 45-60 s under TCG). Run it with
+/// `ZEROBP_CAN_VM=1 cargo test -p zerobp-daemon --test e2e -- --ignored --exact can::daemon_and_plc_over_vcan_in_a_vm`;
+/// `.ci/run` does.
 #[test]
+#[ignore = "boots a qemu VM with a CAN kernel (45-60 s): see the doc comment for the command"]
 fn daemon_and_plc_over_vcan_in_a_vm() {
-    if std::env::var("ZEROBP_CAN_VM").as_deref() != Ok("1") {
-        eprintln!(
-            "skipped: the CAN link over real socketcan needs the VM of tests/can-vm (this kernel has no CAN); \
-             set ZEROBP_CAN_VM=1 to boot it (45-60 s under TCG), or run tests/can-vm/daemon-can.sh"
-        );
-        return;
-    }
+    assert_eq!(
+        std::env::var("ZEROBP_CAN_VM").as_deref(),
+        Ok("1"),
+        "set ZEROBP_CAN_VM=1 to run the CAN VM test (it boots qemu for 45-60 s)"
+    );
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let exe = std::env::current_exe().expect("the test binary's path");
     let st = Command::new(repo.join("tests/can-vm/daemon-can.sh"))
@@ -79,7 +82,7 @@ fn cube_stl() -> String {
 #[test]
 #[ignore = "the host half of tests/can-vm/daemon-can.sh (ZEROBP_CAN_WORK)"]
 fn vcan_prepare() {
-    let Some(w) = work() else { return };
+    let w = work();
     std::fs::create_dir_all(&w).expect("work dir");
     let frame = w.join("frame");
     std::fs::create_dir_all(&frame).expect("frame dir");
@@ -186,7 +189,7 @@ fn median(v: &mut [f64]) -> f64 {
 #[test]
 #[ignore = "the host half of tests/can-vm/daemon-can.sh (ZEROBP_CAN_WORK)"]
 fn vcan_check() {
-    let Some(w) = work() else { return };
+    let w = work();
     let (mut all_rtt, mut all_link) = (Vec::new(), Vec::new());
     let mut report = Vec::new();
     for (mode, fd, trigger, short) in

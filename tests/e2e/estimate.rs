@@ -6,28 +6,8 @@ use super::{run, text};
 fn estimate_writes_results_that_eval_reads() {
     let dir = tempfile::tempdir().expect("tempdir");
     let ds = dir.path().join("ds");
-    let o = run(&[
-        "synth",
-        "--out",
-        ds.to_str().expect("utf8"),
-        "--procedural",
-        "1",
-        "--procedural-start",
-        "4",
-        "--images",
-        "1",
-        "--count",
-        "4",
-        "--width",
-        "480",
-        "--height",
-        "384",
-        "--focal",
-        "420",
-        "--seed",
-        "2",
-    ]);
-    assert!(o.status.success(), "{:?}", text(&o));
+    super::SmallBins { parts: super::procedural_args(1, 4), images: 1, count: "4", image: [480, 384, 420], seed: 2 }
+        .write(&ds);
     let csv = dir.path().join("results.csv");
     let overlays = dir.path().join("overlays");
     let o = run(&[

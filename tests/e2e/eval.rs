@@ -5,9 +5,9 @@ use std::path::Path;
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 use zerobp_bop::dataset::{CameraParams, FrameData, GtInfo, GtPose, ModelInfo, SceneWriter, write_models};
 use zerobp_bop::results::{PoseEstimate, write_results_csv};
-use zerobp_core::mesh::TriMesh;
-use zerobp_core::symmetry::Symmetries;
-use zerobp_core::transform::Rigid3;
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::symmetry::Symmetries;
+use zerobp_core::geometry::transform::Rigid3;
 
 use super::{run, text};
 

@@ -29,9 +29,15 @@ impl Row {
             self.cycles += 1;
             *self.codes.entry(l["status"].as_str().unwrap_or("?").to_string()).or_default() += 1;
         }
-        self.stale += summary["stale_poses"].as_u64().unwrap_or(0);
-        self.duplicate += summary["duplicate_poses"].as_u64().unwrap_or(0);
+        self.stale += counter(summary, "stale_poses");
+        self.duplicate += counter(summary, "duplicate_poses");
     }
+}
+
+/// A counter of the PLC's summary line: a missing or non-numeric one is a
+/// failure, never a silent zero.
+fn counter(summary: &serde_json::Value, key: &str) -> u64 {
+    summary[key].as_u64().unwrap_or_else(|| panic!("the PLC summary has no numeric {key:?}: {summary}"))
 }
 
 fn ok_or_nopick(l: &serde_json::Value) -> bool {
@@ -144,8 +150,8 @@ fn fault_matrix() {
         let mut row = Row {
             injected: format!(
                 "{} corrupted frames, {} re-sent triggers",
-                sum["corrupted_sent"].as_u64().unwrap_or(0),
-                sum["retries_used"].as_u64().unwrap_or(0)
+                counter(&sum, "corrupted_sent"),
+                counter(&sum, "retries_used")
             ),
             ..Row::default()
         };

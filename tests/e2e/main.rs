@@ -30,6 +30,54 @@ fn text(o: &Output) -> (String, String) {
     (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
 }
 
+/// A small synthetic bin dataset: the one argument list of `zerobp synth`
+/// the tests share. `parts`: the part arguments (`--part FILE` or
+/// `--procedural N --procedural-start K`); `image`: width, height, focal.
+struct SmallBins<'a> {
+    parts: Vec<String>,
+    images: u32,
+    count: &'a str,
+    image: [u32; 3],
+    seed: u32,
+}
+
+impl SmallBins<'_> {
+    fn args(&self, out: &Path) -> Vec<String> {
+        let mut a = vec!["synth".to_string(), "--out".into(), out.to_str().expect("utf8 path").into()];
+        a.extend(self.parts.iter().cloned());
+        for (k, v) in [
+            ("--images", self.images.to_string()),
+            ("--count", self.count.to_string()),
+            ("--width", self.image[0].to_string()),
+            ("--height", self.image[1].to_string()),
+            ("--focal", self.image[2].to_string()),
+            ("--seed", self.seed.to_string()),
+        ] {
+            a.push(k.into());
+            a.push(v);
+        }
+        a
+    }
+
+    /// Writes the dataset to `out`, failing the test with synth's output if
+    /// it fails.
+    fn write(&self, out: &Path) {
+        let args = self.args(out);
+        let o = zerobp().args(&args).output().expect("run zerobp synth");
+        assert!(o.status.success(), "zerobp {}: {:?}", args.join(" "), text(&o));
+    }
+}
+
+/// `--part FILE` of a shared development part.
+fn part_args(rel: &str) -> Vec<String> {
+    vec!["--part".into(), shared_part(rel).to_str().expect("utf8 path").into()]
+}
+
+/// `--procedural N --procedural-start K`.
+fn procedural_args(n: u32, start: u32) -> Vec<String> {
+    vec!["--procedural".into(), n.to_string(), "--procedural-start".into(), start.to_string()]
+}
+
 fn shared_part(rel: &str) -> PathBuf {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/parts").join(rel);
     assert!(

@@ -4,35 +4,22 @@
 
 use zerobp_bop::dataset::Dataset;
 use zerobp_bop::results::{PoseEstimate, write_results_csv};
-use zerobp_core::transform::Rigid3;
+use zerobp_core::geometry::transform::Rigid3;
 
-use super::{run, shared_part, text};
+use super::{run, text};
 
 #[test]
 fn the_ground_truth_picks_correct_parts_and_shifted_poses_do_not() {
     let dir = tempfile::tempdir().expect("tempdir");
     let root = dir.path().join("bins");
-    let part = shared_part("itodd/obj_10.stl");
-    let o = run(&[
-        "synth",
-        "--out",
-        root.to_str().expect("utf8"),
-        "--part",
-        part.to_str().expect("utf8"),
-        "--images",
-        "3",
-        "--count",
-        "6..8",
-        "--width",
-        "320",
-        "--height",
-        "256",
-        "--focal",
-        "280",
-        "--seed",
-        "7",
-    ]);
-    assert!(o.status.success(), "{:?}", text(&o));
+    super::SmallBins {
+        parts: super::part_args("itodd/obj_10.stl"),
+        images: 3,
+        count: "6..8",
+        image: [320, 256, 280],
+        seed: 7,
+    }
+    .write(&root);
     let ds = Dataset::open(&root, "test").expect("dataset");
     let gt_results = |offset: &Rigid3| -> Vec<PoseEstimate> {
         ds.frames()

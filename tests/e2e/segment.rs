@@ -6,28 +6,8 @@ use super::{run, text};
 fn segments_a_synthetic_bin_and_scores_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("ds");
-    let o = run(&[
-        "synth",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--procedural",
-        "2",
-        "--procedural-start",
-        "3",
-        "--images",
-        "1",
-        "--count",
-        "5",
-        "--width",
-        "480",
-        "--height",
-        "384",
-        "--focal",
-        "400",
-        "--seed",
-        "4",
-    ]);
-    assert!(o.status.success(), "{:?}", text(&o));
+    super::SmallBins { parts: super::procedural_args(2, 3), images: 1, count: "5", image: [480, 384, 400], seed: 4 }
+        .write(&out);
     let overlays = dir.path().join("overlays");
     for extra in [&["--calibrated-bin"][..], &[][..]] {
         let mut args = vec![

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::{run, shared_part, text};
+use super::{run, text};
 
 fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     let mut out = BTreeMap::new();
@@ -22,40 +22,22 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     out
 }
 
-fn synth(out: &Path, seed: &str) -> std::process::Output {
-    let part = shared_part("itodd/obj_10.stl");
-    run(&[
-        "synth",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--part",
-        part.to_str().expect("utf8"),
-        "--procedural",
-        "1",
-        "--images",
-        "2",
-        "--count",
-        "4..6",
-        "--width",
-        "256",
-        "--height",
-        "208",
-        "--focal",
-        "220",
-        "--seed",
-        seed,
-    ])
+fn synth(out: &Path, seed: u32) -> std::process::Output {
+    let mut parts = super::part_args("itodd/obj_10.stl");
+    parts.extend(["--procedural".to_string(), "1".into()]);
+    let bins = super::SmallBins { parts, images: 2, count: "4..6", image: [256, 208, 220], seed };
+    super::zerobp().args(bins.args(out)).output().expect("run zerobp synth")
 }
 
 #[test]
 fn synth_is_deterministic_and_readable() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
-    let o = synth(&a, "7");
+    let o = synth(&a, 7);
     assert!(o.status.success(), "{:?}", text(&o));
     assert!(text(&o).1.contains("[4/4]"), "progress is shown: {}", text(&o).1);
-    assert!(synth(&b, "7").status.success());
-    assert!(synth(&c, "8").status.success());
+    assert!(synth(&b, 7).status.success());
+    assert!(synth(&c, 8).status.success());
     let (fa, fb, fc) = (files(&a), files(&b), files(&c));
     assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
     for (k, v) in &fa {

@@ -1,0 +1,490 @@
+//! Picking-box-aware detection, step one: find the bin and keep only what is
+//! inside it.
+//!
+//! ZeroBP's first stage localises the box before looking for parts, because
+//! bin walls and the table are the largest, most part-like structures in the
+//! frame. With a calibrated bin box (its pose in the camera and its inner
+//! size) the ROI is exact; without one, the bin floor is found as the
+//! dominant plane facing the camera in the centre of the image (where the
+//! bin is and the table is not), the inner rectangle as the minimum-area
+//! rectangle around the visible floor, and the walls are cut away by a
+//! margin. An empty or full bin whose floor cannot be seen is an explicit
+//! error, not a guess.
+
+use nalgebra::{Point3, Rotation3, UnitQuaternion, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::frame::depth::DepthFrame;
+use crate::geometry::plane::{PlaneError, RansacParams, ransac_plane};
+use crate::geometry::transform::Rigid3;
+
+/// A bin box: `camera_from_bin` (origin at the inner floor centre, z up into
+/// the bin's open side) and the inner size, metres.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BinBox {
+    pub camera_from_bin: Rigid3,
+    pub inner_m: [f64; 3],
+}
+
+/// How to find the bin.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum BinPrior {
+    /// Calibrated at installation: trust it.
+    Calibrated(BinBox),
+    /// Detect the floor and inner rectangle in every frame.
+    Detect,
+}
+
+/// Settings of bin localisation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BinParams {
+    /// Floor normals may tilt this much from the optical axis.
+    pub max_floor_tilt_deg: f64,
+    pub ransac_iterations: usize,
+    /// Floor inlier distance.
+    pub floor_threshold_m: f64,
+    /// Planes with more than 10 % of their points in the outer
+    /// (1 − centre_window)/8 of the image are the table, not the floor.
+    pub centre_window: f64,
+    /// Points closer than this to a wall are dropped (wall surface, noise).
+    pub wall_margin_m: f64,
+    /// Points less than this above the floor are floor.
+    pub floor_clearance_m: f64,
+    /// Pixel stride when sampling points for the floor fit.
+    pub stride: u32,
+    pub seed: u64,
+}
+
+impl Default for BinParams {
+    fn default() -> Self {
+        Self {
+            max_floor_tilt_deg: 25.0,
+            ransac_iterations: 300,
+            floor_threshold_m: 0.003,
+            centre_window: 0.6,
+            wall_margin_m: 0.008,
+            floor_clearance_m: 0.004,
+            stride: 4,
+            seed: 0xb1a,
+        }
+    }
+}
+
+/// Why the bin was not found.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum BinError {
+    #[error("no bin floor visible: {0} (configure the calibrated bin box if the bin is often full)")]
+    NoFloor(PlaneError),
+    #[error("the visible floor covers only {found} sampled points, at least {required} needed to outline the bin")]
+    FloorTooSmall { found: usize, required: usize },
+}
+
+/// The bin found in a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BinDetection {
+    pub bin: BinBox,
+    /// Per pixel: inside the bin, above the floor, away from the walls.
+    pub roi: Vec<bool>,
+    /// Pixels in the ROI.
+    pub roi_pixels: usize,
+    /// Whether the box came from calibration (true) or detection.
+    pub calibrated: bool,
+}
+
+/// Finds the bin in `frame` and the ROI of pixels that can be parts.
+pub fn localize_bin(frame: &DepthFrame, prior: &BinPrior, params: &BinParams) -> Result<BinDetection, BinError> {
+    let (bin, calibrated) = match prior {
+        BinPrior::Calibrated(b) => (*b, true),
+        BinPrior::Detect => (detect_bin(frame, params)?, false),
+    };
+    let bin_from_camera = bin.camera_from_bin.inverse();
+    let [ix, iy, iz] = bin.inner_m;
+    let (hx, hy) = (ix / 2.0 - params.wall_margin_m, iy / 2.0 - params.wall_margin_m);
+    let top = if iz > 0.0 { iz + 0.5 } else { f64::INFINITY };
+    let mut roi = vec![false; frame.depth_m().len()];
+    let mut roi_pixels = 0;
+    for (i, r) in roi.iter_mut().enumerate() {
+        let Some(p) = frame.point_at(i) else { continue };
+        let q = bin_from_camera * p;
+        if q.x.abs() < hx && q.y.abs() < hy && q.z > params.floor_clearance_m && q.z < top {
+            *r = true;
+            roi_pixels += 1;
+        }
+    }
+    Ok(BinDetection { bin, roi, roi_pixels, calibrated })
+}
+
+fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError> {
+    let (w, h) = (frame.width(), frame.height());
+    let stride = params.stride.max(1) as usize;
+    let band = |n: u32| ((1.0 - params.centre_window) / 2.0 * n as f64).max(1.0) as u32;
+    let (bu, bv) = (band(w) / 4 + 1, band(h) / 4 + 1);
+    let mut points = Vec::new();
+    let mut at_border = Vec::new();
+    for v in (0..h).step_by(stride) {
+        for u in (0..w).step_by(stride) {
+            if let Some(p) = frame.point(u, v) {
+                points.push(p);
+                at_border.push(u < bu || v < bv || u + bu >= w || v + bv >= h);
+            }
+        }
+    }
+    let ransac = RansacParams {
+        iterations: params.ransac_iterations,
+        threshold_m: params.floor_threshold_m,
+        min_inliers: 30,
+        max_tilt_rad: params.max_floor_tilt_deg.to_radians(),
+        seed: params.seed,
+    };
+    // Up to six planes facing the camera, peeled off one after the other:
+    // typically the table around the bin, the bin floor, the rim and the
+    // tops of flat parts. The table is the one that reaches the image
+    // border; the floor is the farthest of the others with real support.
+    let mut remaining: Vec<usize> = (0..points.len()).collect();
+    let mut candidates: Vec<(crate::geometry::plane::Plane, usize, f64)> = Vec::new();
+    let mut first_error = None;
+    for _ in 0..6 {
+        let subset: Vec<Point3<f64>> = remaining.iter().map(|&i| points[i]).collect();
+        // Table, floor and rim are parallel: after the best-supported plane
+        // the others are searched parallel to it, so that a plane slanted
+        // through the floor on one side and the table on the other (20 mm
+        // apart, both within the inlier distance somewhere) cannot win.
+        let found = match candidates.first() {
+            Some(first) => parallel_plane(&subset, &first.0.normal, params.floor_threshold_m, ransac.min_inliers),
+            None => ransac_plane(&subset, Some(&Vector3::z()), &ransac),
+        };
+        match found {
+            Ok((plane, inliers)) => {
+                let border = inliers.iter().filter(|&&k| at_border[remaining[k]]).count() as f64 / inliers.len() as f64;
+                candidates.push((plane.facing(&Point3::origin()), inliers.len(), border));
+                let taken: std::collections::HashSet<usize> = inliers.iter().map(|&k| remaining[k]).collect();
+                remaining.retain(|i| !taken.contains(i));
+            }
+            Err(e) => {
+                first_error.get_or_insert(e);
+                break;
+            }
+        }
+    }
+    let inner: Vec<&(crate::geometry::plane::Plane, usize, f64)> = candidates.iter().filter(|c| c.2 < 0.1).collect();
+    let best_support = inner.iter().map(|c| c.1).max().unwrap_or(0);
+    let floor = inner
+        .iter()
+        .filter(|c| c.1 * 4 >= best_support)
+        .max_by(|a, b| a.0.offset.abs().total_cmp(&b.0.offset.abs()))
+        .map(|c| c.0);
+    let Some(floor) = floor else {
+        return Err(BinError::NoFloor(first_error.unwrap_or(PlaneError::NoConsensus {
+            best: 0,
+            required: 30,
+            threshold_m: params.floor_threshold_m,
+        })));
+    };
+    finish_detection(frame, floor, params)
+}
+
+/// The plane with normal `normal` holding the most `points` within
+/// `threshold_m`: a one-dimensional search over the points' heights along
+/// the normal. The offset is the median height of the inliers.
+fn parallel_plane(
+    points: &[Point3<f64>],
+    normal: &Vector3<f64>,
+    threshold_m: f64,
+    min_inliers: usize,
+) -> Result<(crate::geometry::plane::Plane, Vec<usize>), PlaneError> {
+    let mut heights: Vec<(f64, usize)> = points.iter().enumerate().map(|(i, p)| (normal.dot(&p.coords), i)).collect();
+    heights.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut best, mut lo) = ((0usize, 0usize), 0usize);
+    for hi in 0..heights.len() {
+        while heights[hi].0 - heights[lo].0 > 2.0 * threshold_m {
+            lo += 1;
+        }
+        if hi + 1 - lo > best.1 - best.0 {
+            best = (lo, hi + 1);
+        }
+    }
+    let window = &heights[best.0..best.1];
+    if window.len() < min_inliers.max(3) {
+        return Err(PlaneError::NoConsensus { best: window.len(), required: min_inliers.max(3), threshold_m });
+    }
+    let offset = window[window.len() / 2].0;
+    let inliers = heights.iter().filter(|h| (h.0 - offset).abs() <= threshold_m).map(|h| h.1).collect();
+    Ok((crate::geometry::plane::Plane { normal: *normal, offset }, inliers))
+}
+
+/// From the floor plane, the bin frame and inner rectangle: all floor-plane
+/// points of the frame are collected, and the minimum-area rectangle around
+/// them is the inner floor.
+fn finish_detection(
+    frame: &DepthFrame,
+    floor: crate::geometry::plane::Plane,
+    params: &BinParams,
+) -> Result<BinBox, BinError> {
+    let floor = floor.facing(&Point3::origin());
+    let z_axis = floor.normal; // towards the camera: up out of the bin
+    let mut pts = Vec::new();
+    let s = params.stride.max(1);
+    for v in (0..frame.height()).step_by(s as usize) {
+        for u in (0..frame.width()).step_by(s as usize) {
+            if let Some(p) = frame.point(u, v).filter(|p| floor.signed_distance(p).abs() <= params.floor_threshold_m) {
+                pts.push(p);
+            }
+        }
+    }
+    if pts.len() < 30 {
+        return Err(BinError::FloorTooSmall { found: pts.len(), required: 30 });
+    }
+    // In-plane axes: any orthonormal pair, then the rectangle angle.
+    let x0 = z_axis.cross(&Vector3::y()).try_normalize(1e-9).unwrap_or_else(|| z_axis.cross(&Vector3::x()).normalize());
+    let y0 = z_axis.cross(&x0);
+    let origin = Point3::from(z_axis * floor.offset);
+    let flat: Vec<Vector2<f64>> =
+        pts.iter().map(|p| Vector2::new((p - origin).dot(&x0), (p - origin).dot(&y0))).collect();
+    let angle = wall_angle(frame, &floor, &x0, &y0, params).unwrap_or_else(|| min_area_rectangle(&flat).0);
+    // Robust extent along the rectangle's axes: stray floor-height points
+    // (noise at the foot of a wall, a flying pixel) must not widen the bin.
+    let (ca, sa) = (angle.cos(), angle.sin());
+    let mut xs: Vec<f64> = flat.iter().map(|p| ca * p.x + sa * p.y).collect();
+    let mut ys: Vec<f64> = flat.iter().map(|p| -sa * p.x + ca * p.y).collect();
+    xs.sort_by(f64::total_cmp);
+    ys.sort_by(f64::total_cmp);
+    let q = |v: &[f64], f: f64| v[((v.len() - 1) as f64 * f).round() as usize];
+    let (min, max) = (Vector2::new(q(&xs, 0.005), q(&ys, 0.005)), Vector2::new(q(&xs, 0.995), q(&ys, 0.995)));
+    let (c, sn) = (angle.cos(), angle.sin());
+    let x_axis = x0 * c + y0 * sn;
+    let y_axis = z_axis.cross(&x_axis);
+    let centre2 = (min + max) / 2.0;
+    let centre = origin + x_axis * centre2.x + y_axis * centre2.y;
+    let rot = Rotation3::from_basis_unchecked(&[x_axis, y_axis, z_axis]);
+    let camera_from_bin = Rigid3::from_parts(centre.coords.into(), UnitQuaternion::from_rotation_matrix(&rot));
+    // Samples are `stride` pixels apart: the true edge lies up to one
+    // spacing beyond the outermost sample, half a spacing on average.
+    let spacing = s as f64 * floor.offset.abs() / frame.intrinsics.fx;
+    let size = max - min + Vector2::repeat(0.5 * spacing);
+    Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, 0.0] })
+}
+
+/// The bin's orientation in the floor plane (angle of its x axis from `x0`
+/// towards `y0`, in [0, π/2)) from its walls: surfaces standing upright on
+/// the floor vote with their horizontal normal, folded modulo 90°. The
+/// floor's own outline is cut up by the parts lying on it, so a rectangle
+/// fitted to it can turn; four walls of a bin outvote the flanks of the
+/// parts. `None` without clear wall evidence.
+fn wall_angle(
+    frame: &DepthFrame,
+    floor: &crate::geometry::plane::Plane,
+    x0: &Vector3<f64>,
+    y0: &Vector3<f64>,
+    params: &BinParams,
+) -> Option<f64> {
+    const BINS: usize = 180; // 0.5° each over 90°
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let mut votes = vec![0.0f64; BINS];
+    let s = params.stride.max(1);
+    for v in (0..frame.height()).step_by(s as usize) {
+        for u in (0..frame.width()).step_by(s as usize) {
+            let Some(p) = frame.point(u, v) else { continue };
+            if floor.signed_distance(&p) <= 2.0 * params.floor_clearance_m {
+                continue;
+            }
+            let Some(n) = frame.normal(u, v, 2) else { continue };
+            // Within 15° of horizontal.
+            if n.dot(&floor.normal).abs() > 0.26 {
+                continue;
+            }
+            let a = n.dot(y0).atan2(n.dot(x0)).rem_euclid(quarter);
+            votes[((a / quarter * BINS as f64) as usize).min(BINS - 1)] += 1.0;
+        }
+    }
+    let total: f64 = votes.iter().sum();
+    if total < 100.0 {
+        return None;
+    }
+    // ±2° window, circular over the 90° period.
+    let window = |k: usize| (0..9).map(|d| votes[(k + BINS + d - 4) % BINS]).sum::<f64>();
+    let (peak, support) = (0..BINS).map(|k| (k, window(k))).max_by(|a, b| a.1.total_cmp(&b.1)).unwrap_or((0, 0.0));
+    // A clear peak: uniform votes would put 5 % of them in the window.
+    if support < 0.2 * total {
+        return None;
+    }
+    // Vote-weighted mean inside the window, unwrapped around the peak.
+    let (mut sum, mut weight) = (0.0, 0.0);
+    for d in 0..9 {
+        let k = (peak + BINS + d - 4) % BINS;
+        let offset = d as f64 - 4.0;
+        sum += votes[k] * (peak as f64 + offset + 0.5);
+        weight += votes[k];
+    }
+    Some((sum / weight / BINS as f64 * quarter).rem_euclid(quarter))
+}
+
+/// The minimum-area rectangle (angle in [0, π/2), min and max corner in the
+/// rotated frame) around 2D points, by a 0.5° scan and a local refinement.
+fn min_area_rectangle(points: &[Vector2<f64>]) -> (f64, Vector2<f64>, Vector2<f64>) {
+    let extent = |a: f64| {
+        let (c, s) = (a.cos(), a.sin());
+        let mut min = Vector2::repeat(f64::INFINITY);
+        let mut max = Vector2::repeat(f64::NEG_INFINITY);
+        for p in points {
+            let q = Vector2::new(c * p.x + s * p.y, -s * p.x + c * p.y);
+            min = min.inf(&q);
+            max = max.sup(&q);
+        }
+        (min, max)
+    };
+    let area = |a: f64| {
+        let (min, max) = extent(a);
+        (max - min).product()
+    };
+    let mut best = (0.0, f64::INFINITY);
+    for k in 0..180 {
+        let a = (k as f64 * 0.5).to_radians();
+        let ar = area(a);
+        if ar < best.1 {
+            best = (a, ar);
+        }
+    }
+    let mut a = best.0;
+    let mut step = 0.25f64.to_radians();
+    for _ in 0..12 {
+        for cand in [a - step, a + step] {
+            if area(cand) < area(a) {
+                a = cand;
+            }
+        }
+        step /= 2.0;
+    }
+    let (min, max) = extent(a);
+    (a, min, max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::camera::Intrinsics;
+
+    /// A synthetic top-down frame, ray-cast: table at 1.02 m, bin floor at
+    /// 1.0 m inside a rotated 0.3 × 0.2 m rectangle, vertical walls 1 cm thick
+    /// rising to 0.85 m, and a box part 4 cm tall on the floor.
+    fn frame(rot_deg: f64) -> (DepthFrame, [f64; 2]) {
+        frame_with(rot_deg, false)
+    }
+
+    /// `covered`: a 3 cm slab also covers the floor where x + 2y > −0.05 m
+    /// (bin coordinates), leaving a slanted strip of floor in view.
+    fn frame_with(rot_deg: f64, covered: bool) -> (DepthFrame, [f64; 2]) {
+        let k = Intrinsics { width: 320, height: 240, fx: 300.0, fy: 300.0, cx: 160.0, cy: 120.0 };
+        let (c, s) = (rot_deg.to_radians().cos(), rot_deg.to_radians().sin());
+        let mut d = vec![0f32; 320 * 240];
+        for v in 0..240 {
+            for u in 0..320 {
+                let ray = Vector3::new((u as f64 - 160.0) / 300.0, (v as f64 - 120.0) / 300.0, 1.0);
+                // Ray direction per unit depth in bin coordinates.
+                let (a, b) = (c * ray.x + s * ray.y, -s * ray.x + c * ray.y);
+                let inside = |z: f64, hx: f64, hy: f64| (a * z).abs() < hx && (b * z).abs() < hy;
+                let z = if inside(0.96, 0.03, 0.02) {
+                    0.96
+                } else if covered && inside(0.97, 0.15, 0.1) && 0.97 * (a + 2.0 * b) > -0.05 {
+                    0.97
+                } else if inside(1.0, 0.15, 0.1) {
+                    1.0
+                } else if inside(0.85, 0.15, 0.1) {
+                    // Through the opening onto a vertical inner wall.
+                    (0.15 / a.abs()).min(0.1 / b.abs())
+                } else if inside(0.85, 0.16, 0.11) {
+                    0.85
+                } else {
+                    1.02
+                };
+                d[v * 320 + u] = z as f32;
+            }
+        }
+        (DepthFrame::try_new(k, d).expect("valid"), [0.3, 0.2])
+    }
+
+    #[test]
+    fn detects_a_rotated_bin_and_keeps_only_the_part() {
+        for rot in [0.0, 20.0] {
+            let (f, [sx, sy]) = frame(rot);
+            let det = localize_bin(&f, &BinPrior::Detect, &BinParams::default()).expect("bin");
+            assert!(!det.calibrated);
+            let [ix, iy, _] = det.bin.inner_m;
+            let (a, b) = if ix > iy { (ix, iy) } else { (iy, ix) };
+            assert!((a - sx).abs() < 0.01 && (b - sy).abs() < 0.01, "inner {ix} × {iy}");
+            let z = det.bin.camera_from_bin.translation.vector.z;
+            assert!((z - 1.0).abs() < 0.002, "floor at {z}");
+            // The ROI is the part's top: 6 × 4 cm at 0.96 m ≈ 18.75 × 12.5 px.
+            let expected = (0.06 * 300.0 / 0.96) * (0.04 * 300.0 / 0.96);
+            assert!((det.roi_pixels as f64 - expected).abs() < 0.2 * expected, "{} vs {expected}", det.roi_pixels);
+        }
+    }
+
+    #[test]
+    fn the_walls_orient_a_bin_whose_floor_is_mostly_covered() {
+        for rot in [0.0, 20.0, 35.0] {
+            let (f, _) = frame_with(rot, true);
+            let det = localize_bin(&f, &BinPrior::Detect, &BinParams::default()).expect("bin");
+            let x = det.bin.camera_from_bin.rotation * Vector3::x();
+            // The bin's x axis, folded modulo 90° against the true one.
+            let angle = x.y.atan2(x.x).to_degrees();
+            let off = (angle - rot).rem_euclid(90.0);
+            let off = off.min(90.0 - off);
+            // (The outline of the visible floor alone turns the rectangle by
+            // up to 20° here.)
+            assert!(off < 2.0, "rotation {rot}°: bin axis at {angle:.1}°");
+            let z = det.bin.camera_from_bin.translation.vector.z;
+            assert!((z - 1.0).abs() < 0.002, "floor at {z}");
+        }
+    }
+
+    #[test]
+    fn parallel_planes_are_found_by_height() {
+        // A floor at 1.0 m (600 points), a table 2 cm farther (900), and a
+        // slanted board between them (300): searched along the table's
+        // normal, the floor comes out level and with its own points only.
+        let mut pts = Vec::new();
+        for i in 0..30 {
+            for j in 0..30 {
+                let (x, y) = (i as f64 * 0.01, j as f64 * 0.01);
+                pts.push(Point3::new(x, y, 1.02));
+                if j < 20 {
+                    pts.push(Point3::new(x, y, 1.0 + 0.0005 * ((i + j) % 3) as f64));
+                }
+                if j < 10 {
+                    // 0.99 m to 1.03 m across the patch.
+                    pts.push(Point3::new(x, y, 0.99 + 0.138 * x));
+                }
+            }
+        }
+        let up = -Vector3::z();
+        let (table, t_in) = parallel_plane(&pts, &up, 0.003, 30).expect("table");
+        // The table and the few board points at its height.
+        assert!((900..950).contains(&t_in.len()), "{} inliers", t_in.len());
+        assert!((table.offset + 1.02).abs() < 1e-9);
+        let rest: Vec<Point3<f64>> = (0..pts.len()).filter(|i| !t_in.contains(i)).map(|i| pts[i]).collect();
+        let (floor, f_in) = parallel_plane(&rest, &up, 0.003, 30).expect("floor");
+        assert!((floor.offset + 1.0005).abs() < 0.001, "floor at {}", -floor.offset);
+        assert!((600..650).contains(&f_in.len()), "{} inliers", f_in.len());
+        assert!(parallel_plane(&rest[..10], &up, 0.003, 30).is_err());
+    }
+
+    #[test]
+    fn calibrated_box_and_missing_floor() {
+        let (f, _) = frame(0.0);
+        let bin_from_camera = Rigid3::from_parts(
+            Vector3::new(0.0, 0.0, 1.0).into(),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let bin = BinBox { camera_from_bin: bin_from_camera.inverse(), inner_m: [0.3, 0.2, 0.15] };
+        let det = localize_bin(&f, &BinPrior::Calibrated(bin), &BinParams::default()).expect("bin");
+        assert!(det.calibrated && det.roi_pixels > 150);
+        // A frame that is all table far from a plane facing the camera… a
+        // steep ramp: no floor within the allowed tilt.
+        let k = Intrinsics { width: 64, height: 48, fx: 60.0, fy: 60.0, cx: 32.0, cy: 24.0 };
+        let ramp: Vec<f32> = (0..64 * 48).map(|i| 0.5 + 0.05 * (i % 64) as f32).collect();
+        let f = DepthFrame::try_new(k, ramp).expect("valid");
+        assert!(matches!(localize_bin(&f, &BinPrior::Detect, &BinParams::default()), Err(BinError::NoFloor(_))));
+    }
+}

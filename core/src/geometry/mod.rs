@@ -1,0 +1,12 @@
+//! Geometry: rigid transforms, the pinhole camera, nearest-neighbour search,
+//! point clouds, weighted SVD, planes, validated meshes and their
+//! symmetries — what every later stage is built from.
+
+pub mod camera;
+pub mod cloud;
+pub mod mesh;
+pub mod plane;
+pub mod spatial;
+pub mod symmetry;
+pub mod transform;
+pub mod wsvd;

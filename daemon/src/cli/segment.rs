@@ -1,0 +1,164 @@
+//! `zerobp segment`: bin localisation and zero-shot instance segmentation on
+//! a BOP dataset, scored against its visible masks.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use zerobp_bop::dataset::{Dataset, FrameRef};
+use zerobp_bop::frames::{load_frame, recorded_bin};
+use zerobp_core::frame::bin::BinPrior;
+use zerobp_core::frame::depth::DepthFrame;
+use zerobp_core::frame::segment::{Miss, Segment, SegmentParams, classify_miss, segment_matches};
+use zerobp_pipeline::PipelineParams;
+
+use crate::overlay::segment_overlay;
+
+#[derive(Debug, Args)]
+pub struct SegmentArgs {
+    /// BOP dataset directory.
+    #[arg(long)]
+    dataset: PathBuf,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Use the bin box the dataset records (synthetic scenes) instead of
+    /// detecting it.
+    #[arg(long)]
+    calibrated_bin: bool,
+    /// Ground-truth instances count as targets from this visible fraction.
+    #[arg(long, default_value_t = 0.5)]
+    visib_min: f64,
+    /// Only the first N frames.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Region growing: neighbours within this angle always link (degrees).
+    #[arg(long, default_value_t = SegmentParams::default().smooth_deg)]
+    smooth_deg: f64,
+    /// Region growing: pixel step of the normal estimate.
+    #[arg(long, default_value_t = SegmentParams::default().normal_step)]
+    normal_step: u32,
+    /// Region growing: absolute tangent-plane tolerance, mm.
+    #[arg(long, default_value_t = SegmentParams::default().depth_jump_abs_m * 1000.0)]
+    jump_mm: f64,
+    /// Write one PNG per frame: depth in gray, each segment in a colour,
+    /// pixels outside the bin ROI darkened.
+    #[arg(long)]
+    overlay_dir: Option<PathBuf>,
+}
+
+/// Bin localisation and segmentation of one BOP frame.
+/// `diameter_m`: of the part expected in the bin; fragments smaller than
+/// `budget.min_segment_frac` of its projected bounding square at the floor's
+/// depth are dropped.
+fn segment_frame(
+    ds: &Dataset,
+    frame: &FrameRef,
+    prior: &BinPrior,
+    diameter_m: Option<f64>,
+    params: &PipelineParams,
+) -> Result<(DepthFrame, zerobp_core::frame::bin::BinDetection, Vec<Segment>)> {
+    let (df, what) = load_frame(ds, frame)?;
+    let (det, segs) =
+        zerobp_pipeline::segment_frame(&df, prior, diameter_m, params).with_context(|| format!("bin of {what}"))?;
+    Ok((df, det, segs))
+}
+
+pub fn run(a: &SegmentArgs) -> Result<()> {
+    let ds = Dataset::open(&a.dataset, &a.split)?;
+    let info = zerobp_bop::dataset::models_info(&a.dataset).unwrap_or_default();
+    let frames: Vec<&FrameRef> = ds.frames().iter().take(a.limit.unwrap_or(usize::MAX)).collect();
+    let (mut matched, mut matched_any, mut n_seg, mut n_gt, mut seconds) = (0usize, 0usize, 0usize, 0usize, 0.0f64);
+    let mut failures = 0;
+    let (mut merged, mut split, mut lost) = (0usize, 0usize, 0usize);
+    println!("| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms |");
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for (n, f) in frames.iter().enumerate() {
+        let prior = if a.calibrated_bin {
+            BinPrior::Calibrated(recorded_bin(&a.dataset, &a.split, f)?)
+        } else {
+            BinPrior::Detect
+        };
+        let t = Instant::now();
+        let diameter = f.gt.first().and_then(|g| info.get(&g.obj_id)).map(|m| m.diameter / 1000.0);
+        let mut params = PipelineParams::default();
+        params.segment = SegmentParams {
+            smooth_deg: a.smooth_deg,
+            normal_step: a.normal_step,
+            depth_jump_abs_m: a.jump_mm / 1000.0,
+            ..params.segment
+        };
+        let result = segment_frame(&ds, f, &prior, diameter, &params);
+        let dt = t.elapsed().as_secs_f64();
+        let (df, det, segs) = match result {
+            Ok(r) => r,
+            Err(e) => {
+                eprintln!("[{}/{}] NoPick: {e:#}", n + 1, frames.len());
+                failures += 1;
+                continue;
+            }
+        };
+        seconds += dt;
+        if let Some(dir) = &a.overlay_dir {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            let path = dir.join(format!("{:06}_{:06}.png", f.scene_id, f.im_id));
+            segment_overlay(&df, &det.roi, &segs)
+                .save(&path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        // Segments are matched against every visible instance (a segment of
+        // a buried part is not a false positive); recall counts top-layer
+        // targets (visib ≥ --visib-min) only.
+        let mut gts = Vec::new();
+        let mut is_target = Vec::new();
+        for (k, info) in f.gt_info.iter().enumerate() {
+            if info.px_count_visib == 0 {
+                continue;
+            }
+            let m = ds.read_mask(&f.mask_visib_paths[k])?;
+            gts.push(
+                m.pixels.iter().enumerate().filter(|(_, p)| **p != 0).map(|(i, _)| i as u32).collect::<Vec<u32>>(),
+            );
+            is_target.push(info.visib_fract >= a.visib_min);
+        }
+        let matches = segment_matches(&segs, &gts, 0.5);
+        let m_any = matches.len();
+        let m = matches.iter().filter(|&&(_, g)| is_target[g]).count();
+        for (g, gt) in gts.iter().enumerate() {
+            if is_target[g] && !matches.iter().any(|&(_, mg)| mg == g) {
+                match classify_miss(&segs, gt) {
+                    Miss::Merged => merged += 1,
+                    Miss::Split => split += 1,
+                    Miss::Lost => lost += 1,
+                }
+            }
+        }
+        let s = segs.len();
+        let g = is_target.iter().filter(|&&t| t).count();
+        matched += m;
+        matched_any += m_any;
+        n_seg += s;
+        n_gt += g;
+        println!(
+            "| {} | {} | {s} | {g} | {m} | {:.2} | {:.2} | {:.0} |",
+            f.scene_id,
+            f.im_id,
+            m_any as f64 / s.max(1) as f64,
+            m as f64 / g.max(1) as f64,
+            dt * 1e3
+        );
+        eprintln!("[{}/{}] scene {} image {}: {s} segments, {m}/{g} targets", n + 1, frames.len(), f.scene_id, f.im_id);
+    }
+    let done = frames.len() - failures;
+    println!();
+    println!(
+        "segments {n_seg} ({matched_any} match an instance), top-layer targets {n_gt} ({matched} matched): precision {:.3}, recall {:.3}; {:.0} ms per image; {failures} frames without a bin",
+        matched_any as f64 / n_seg.max(1) as f64,
+        matched as f64 / n_gt.max(1) as f64,
+        seconds / done.max(1) as f64 * 1e3
+    );
+    println!(
+        "unmatched targets: {merged} merged with neighbours, {split} cut into pieces, {lost} mostly outside every segment"
+    );
+    Ok(())
+}

@@ -1,0 +1,403 @@
+//! `zerobp daemon`: the async shell around the cycle controller.
+//!
+//! One current-thread tokio loop moves events between the link task, the
+//! worker thread and the controller, executes the controller's actions, and
+//! feeds the systemd watchdog — from this loop only, and only while the
+//! controller says the daemon is healthy, so a wedged loop or estimator
+//! stops the pings and systemd restarts the service.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use tokio::sync::mpsc;
+use zerobp_cad::store::ModelStore;
+
+use crate::serve::camera::{Camera, ExecCamera, ReplayCamera, SimCamera};
+use crate::serve::config::{CameraConfig, Config, Transport};
+use crate::serve::cycle::{Action, Clock, Controller, Event, Input, MonotonicClock, Timing};
+use crate::serve::link::{LinkEvent, Opener, Outgoing, run_link};
+use crate::serve::notify::{Notifier, SdNotifier};
+use crate::serve::worker::{BaseFrame, CancelFlag, Estimator, Job, PacEstimator, run_worker};
+
+#[derive(Debug, Args)]
+pub struct DaemonArgs {
+    /// The configuration file (see systemd/zerobp.toml).
+    #[arg(long, default_value = "/etc/zerobp/zerobp.toml")]
+    config: PathBuf,
+    /// Validate the configuration (and that the models load), then exit.
+    #[arg(long)]
+    check: bool,
+}
+
+/// Everything a serving daemon is made of, handed in at construction.
+pub struct Parts {
+    pub timing: Timing,
+    pub reopen: Duration,
+    pub part_ids: BTreeSet<u16>,
+    pub camera: Box<dyn Camera>,
+    pub estimator: Box<dyn Estimator>,
+    pub opener: Opener,
+    pub notifier: Box<dyn Notifier>,
+    pub clock: Arc<dyn Clock>,
+    /// The store's manifest: when it changes (a field install) or on
+    /// SIGHUP, the installed parts are re-read without a restart.
+    pub watch: Option<PathBuf>,
+}
+
+impl std::fmt::Debug for Parts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Parts").field("timing", &self.timing).field("parts", &self.part_ids).finish_non_exhaustive()
+    }
+}
+
+/// Reads the hand-eye result (`robot.base_from_camera`): as `zerobp
+/// calibrate hand-eye` writes it, or by hand (see
+/// `zerobp_calibration::files::parse_hand_eye_file`).
+pub fn read_base_from_camera(path: &std::path::Path) -> Result<zerobp_core::geometry::transform::Rigid3> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read robot.base_from_camera {}", path.display()))?;
+    let (mode, t) = zerobp_calibration::files::parse_hand_eye_file(&text)
+        .with_context(|| format!("robot.base_from_camera {}", path.display()))?;
+    anyhow::ensure!(
+        mode == zerobp_calibration::handeye::HandEyeMode::EyeToHand,
+        "{}: an eye-in-hand calibration (flange_from_camera) needs the flange pose at capture time, \
+         which the daemon does not receive yet: use a fixed camera (eye-to-hand)",
+        path.display()
+    );
+    Ok(t)
+}
+
+/// Builds the serving parts from a validated config.
+pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
+    let store_dir = crate::paths::resolve_store(cfg.store.dir.clone());
+    let store = ModelStore::open(&store_dir)?;
+    let ids = cfg.part_ids()?;
+    let camera: Box<dyn Camera> = match &cfg.camera {
+        CameraConfig::Replay { dataset, split, looped } => Box::new(ReplayCamera::open(dataset, split, *looped)?),
+        CameraConfig::Sim { part, count, seed, scale } => {
+            let m = store.load(part, None).with_context(|| format!("camera.part = \"{part}\""))?;
+            let mesh = m.model.body.mesh().with_context(|| format!("mesh of model {part}"))?;
+            Box::new(SimCamera::new(part, &mesh, *count, *seed, *scale)?)
+        }
+        CameraConfig::Exec { command, timeout_ms } => {
+            let work = std::env::var_os("RUNTIME_DIRECTORY")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| std::env::temp_dir().join(format!("zerobp-{}", std::process::id())));
+            Box::new(ExecCamera::new(command.clone(), *timeout_ms, work))
+        }
+    };
+    let base = match &cfg.robot.base_from_camera {
+        Some(p) => BaseFrame::Calibrated(read_base_from_camera(p)?),
+        None => BaseFrame::Bin,
+    };
+    let manifest = store.dir().join(zerobp_cad::install::MANIFEST);
+    let mut est = PacEstimator::new(store, ids.clone(), base);
+    est.calibrated_bin = cfg.bin.calibrated;
+    let e = &cfg.estimator;
+    if let Some(precision) = e.backend.precision() {
+        let manifest = e.learned_manifest.clone().unwrap_or_else(|| PathBuf::from(zerobp_learned::DEFAULT_MANIFEST));
+        let options = zerobp_learned::SessionOptions { intra_threads: e.ort_threads };
+        match zerobp_learned::PacGraphs::open(&manifest, precision, e.ort_library.as_deref(), &options) {
+            Ok(g) => {
+                tracing::info!(backend = %e.backend, manifest = %manifest.display(), "learned backend loaded");
+                est.graphs = Some(Arc::new(g));
+            }
+            // Degraded, not down: the handcrafted backend needs nothing.
+            Err(err) => tracing::error!(
+                "estimator.backend = \"{}\" cannot be used ({err:#}); serving with the handcrafted FPFH backend",
+                e.backend
+            ),
+        }
+    }
+    let mut params = match &e.params {
+        Some(p) => crate::parts::read_pipeline_params(p).context("estimator.params")?,
+        None => zerobp_pipeline::PipelineParams::default(),
+    };
+    params.budget = zerobp_pipeline::params::Budget {
+        threads: crate::paths::default_threads(),
+        ..zerobp_pipeline::params::Budget::for_instances(cfg.cycle.max_instances)
+    };
+    est.params = params;
+    est.overlay_dir = cfg.output.overlay_dir.clone();
+    est.pick = crate::serve::worker::PickConfig {
+        gripper: cfg.pick.gripper.clone(),
+        settings: zerobp_pipeline::PickSettings {
+            params: zerobp_core::grasp::PickParams {
+                strategy: cfg.pick.strategy.strategy(),
+                max_reach_m: cfg.pick.max_reach_mm.map(|r| r / zerobp_core::geometry::transform::MM_PER_M),
+                ..Default::default()
+            },
+            min_score: cfg.pick.min_score,
+        },
+    };
+    for e in est.apply_installed().errors {
+        tracing::error!("{e}");
+    }
+    let part_ids = Estimator::part_ids(&est);
+    let l = &cfg.link;
+    let opener = match l.transport {
+        Transport::Can => {
+            Opener::Can { interface: l.interface.clone().unwrap_or_default(), base_id: l.can_base_id, fd: l.can_fd }
+        }
+        Transport::Serial => Opener::Serial { path: l.device.clone().unwrap_or_default(), baud: l.baud },
+    };
+    Ok(Parts {
+        timing: Timing {
+            budget_ms: cfg.cycle.budget_ms,
+            capture_ms: cfg.cycle.capture_ms,
+            estimate_ms: cfg.cycle.estimate_ms,
+            reply_ms: cfg.cycle.reply_ms,
+            heartbeat_interval_ms: l.heartbeat_interval_ms,
+            heartbeat_timeout_ms: l.heartbeat_timeout_ms,
+        },
+        reopen: Duration::from_millis(l.reopen_interval_ms),
+        part_ids,
+        camera,
+        estimator: Box::new(est),
+        opener,
+        notifier: Box::new(SdNotifier),
+        clock: Arc::new(MonotonicClock::default()),
+        watch: Some(manifest),
+    })
+}
+
+pub fn run(a: &DaemonArgs) -> Result<()> {
+    let cfg = Config::load(&a.config)?;
+    let mut parts = parts_from_config(&cfg)?;
+    let mut failed = 0;
+    for id in parts.part_ids.clone() {
+        if let Err(e) = parts.estimator.preload(id) {
+            failed += 1;
+            tracing::error!(part_id = id, "{e:#}");
+        }
+    }
+    if a.check {
+        anyhow::ensure!(failed == 0, "{failed} configured part(s) cannot be loaded (see above)");
+        println!("{}: valid; {} part(s) load", a.config.display(), parts.part_ids.len());
+        return Ok(());
+    }
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
+    rt.block_on(async {
+        let shutdown = async {
+            use tokio::signal::unix::{SignalKind, signal};
+            let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else {
+                return std::future::pending().await;
+            };
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+        };
+        serve(parts, shutdown, |_| {}).await
+    })?;
+    Ok(())
+}
+
+/// Serves until `shutdown` resolves; `on_event` sees each operator event
+/// (the demo prints them). Returns the controller's counters.
+pub async fn serve(
+    parts: Parts,
+    shutdown: impl Future<Output = ()>,
+    mut on_event: impl FnMut(&Event),
+) -> Result<crate::serve::cycle::Counters> {
+    let Parts { timing, reopen, part_ids, camera, estimator, opener, notifier, clock, watch } = parts;
+    let stamp = |p: &PathBuf| std::fs::metadata(p).ok().map(|m| (m.modified().ok(), m.len()));
+    let mut watched = watch.as_ref().map(stamp);
+    let mut watch_tick = tokio::time::interval(Duration::from_secs(1));
+    watch_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    let (ev_tx, mut ev_rx) = mpsc::channel::<LinkEvent>(256);
+    let (out_tx, out_rx) = mpsc::channel::<Outgoing>(64);
+    let (rep_tx, mut rep_rx) = mpsc::unbounded_channel();
+    let (job_tx, job_rx) = std::sync::mpsc::channel::<Job>();
+    let requeue = job_tx.clone();
+    let cancel = CancelFlag::default();
+    let worker_cancel = cancel.clone();
+    let worker = std::thread::Builder::new()
+        .name("zerobp-pipeline".into())
+        .spawn(move || run_worker(camera, estimator, job_rx, requeue, rep_tx, worker_cancel))
+        .context("cannot start the pipeline thread")?;
+    let link = tokio::spawn(run_link(opener, reopen, clock.clone(), ev_tx, out_rx));
+
+    let mut ctl = Controller::new(timing, part_ids, clock.now_ms());
+    let wd_period = notifier.watchdog_period();
+    let mut next_wd = 0;
+    let mut link_up = false;
+    let mut dropped_frames = 0u64;
+    notifier.ready();
+    notifier.status("ready: waiting for the PLC");
+    tracing::info!("ready");
+    tokio::pin!(shutdown);
+    loop {
+        let now = clock.now_ms();
+        let wait = ctl.next_due().saturating_sub(now).clamp(1, 100);
+        let input = tokio::select! {
+            _ = &mut shutdown => break,
+            ev = ev_rx.recv() => match ev {
+                Some(LinkEvent::Message(m)) => Some(Input::Received(m)),
+                Some(LinkEvent::Up(what)) => {
+                    link_up = true;
+                    tracing::info!("link up: {what}");
+                    notifier.status(&format!("link up: {what}"));
+                    Some(Input::LinkUp)
+                }
+                Some(LinkEvent::Down(why)) => {
+                    if link_up { tracing::warn!("link down: {why}") } else { tracing::debug!("link down: {why}") }
+                    link_up = false;
+                    notifier.status(&format!("link down: {why}; re-opening"));
+                    Some(Input::LinkDown)
+                }
+                Some(LinkEvent::Dropped(why)) => {
+                    dropped_frames += 1;
+                    tracing::warn!(dropped_frames, "dropped a frame: {why}");
+                    None
+                }
+                Some(LinkEvent::Expired(m)) => {
+                    tracing::warn!(seq = ?m.seq(), "not sent, reply deadline passed: {m:?}");
+                    None
+                }
+                None => break,
+            },
+            r = rep_rx.recv() => match r {
+                Some(r) => Some(Input::Worker(r)),
+                None => anyhow::bail!("the pipeline thread stopped"),
+            },
+            _ = tokio::time::sleep(Duration::from_millis(wait)) => Some(Input::Tick),
+            _ = watch_tick.tick(), if watch.is_some() => {
+                let now_stamp = watch.as_ref().map(stamp);
+                if now_stamp != watched {
+                    watched = now_stamp;
+                    tracing::info!("installed parts changed: reloading");
+                    job_tx.send(Job::Reload).context("the pipeline thread stopped")?;
+                }
+                None
+            }
+            _ = async { match hup.as_mut() { Some(h) => { h.recv().await; } None => std::future::pending().await } } => {
+                tracing::info!("SIGHUP: reloading the installed parts");
+                job_tx.send(Job::Reload).context("the pipeline thread stopped")?;
+                None
+            }
+        };
+        let now = clock.now_ms();
+        if let Some(input) = input {
+            for action in ctl.handle(now, input) {
+                match action {
+                    Action::Send { msg, expires_ms } => {
+                        if let Err(e) = out_tx.try_send(Outgoing { msg, expires_ms }) {
+                            tracing::warn!("link queue full, message dropped: {e}");
+                        }
+                    }
+                    Action::StartCycle { seq, part_id } => {
+                        tracing::debug!(seq, part_id, "trigger");
+                        job_tx.send(Job::Cycle { seq, part_id }).context("the pipeline thread stopped")?;
+                    }
+                    Action::Cancel { seq } => cancel.cancel(seq),
+                    Action::Event(ev) => {
+                        log_event(&ev);
+                        if let Event::CycleDone { .. } | Event::LinkLost { .. } | Event::LinkRestored = ev {
+                            let c = ctl.counters;
+                            let link = if ctl.link_lost() { "PLC silent" } else { "PLC ok" };
+                            notifier.status(&format!(
+                                "{link}; cycles {} (ok {}, no-pick {}, fault {})",
+                                c.ok + c.no_pick + c.faults,
+                                c.ok,
+                                c.no_pick,
+                                c.faults
+                            ));
+                        }
+                        on_event(&ev);
+                    }
+                }
+            }
+        }
+        if let Some(p) = wd_period
+            && now >= next_wd
+            && ctl.healthy(now)
+        {
+            notifier.watchdog();
+            next_wd = now + (p.as_millis() as u64 / 2).max(1);
+        }
+    }
+    notifier.stopping();
+    tracing::info!("stopping");
+    // The worker holds a sender itself (reload results): tell it to stop.
+    let _ = job_tx.send(Job::Stop);
+    drop(job_tx);
+    drop(out_tx);
+    let _ = link.await;
+    // The worker finishes its current cycle (bounded by the estimator's own
+    // cancellation) and exits when the job channel closes.
+    cancel.cancel(u32::MAX);
+    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+    Ok(ctl.counters)
+}
+
+fn log_event(ev: &Event) {
+    match ev {
+        Event::CycleDone { seq, part_id, status, cycle_ms, candidates, score, text } => {
+            let span = tracing::info_span!("cycle", seq, part_id);
+            let _e = span.enter();
+            match status {
+                zerobp_protocol::Status::Fault(_) => {
+                    tracing::warn!(status = %status, cycle_ms, "{text}")
+                }
+                _ => tracing::info!(status = %status, cycle_ms, candidates, score, "{text}"),
+            }
+        }
+        Event::LinkLost { silent_ms } => tracing::warn!(silent_ms, "PLC heartbeat lost"),
+        Event::LinkRestored => tracing::info!("PLC heard again"),
+        Event::LateResultDiscarded { seq } => tracing::warn!(seq, "late result discarded"),
+        Event::Reloaded(r) => {
+            for (id, model) in &r.changed {
+                tracing::info!(part_id = id, model = %model, "now serving the newly installed model");
+            }
+            for id in &r.removed {
+                tracing::info!(part_id = id, "part no longer served");
+            }
+            for e in &r.errors {
+                tracing::error!("{e}");
+            }
+            tracing::info!(parts = ?r.known, "reloaded");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hand_eye_files_are_read_as_calibrate_writes_them_and_flat() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let written = dir.path().join("he.toml");
+        std::fs::write(
+            &written,
+            "mode = \"eye-to-hand\"\ntransform = \"base_from_camera\"\n\n[base_from_camera]\n\
+             translation_mm = [550.0, 20.0, 1200.0]\nquaternion_wxyz = [0.0, 0.995004165, 0.099833417, 0.0]\n\
+             rotation_row_major = [0.980066578, 0.198669331, 0.0, 0.198669331, -0.980066578, 0.0, 0.0, 0.0, -1.0]\n",
+        )
+        .expect("write the hand-eye file");
+        let t = read_base_from_camera(&written).unwrap_or_else(|e| panic!("{e:#}"));
+        assert!((t.translation.vector - nalgebra::Vector3::new(0.55, 0.02, 1.2)).norm() < 1e-9);
+        let flat = dir.path().join("flat.toml");
+        std::fs::write(&flat, "translation_mm = [0.0, 0.0, 1000.0]\nquaternion_wxyz = [0.0, 1.0, 0.0, 0.0]\n")
+            .expect("write the hand-eye file");
+        let t = read_base_from_camera(&flat).unwrap_or_else(|e| panic!("{e:#}"));
+        assert!((t * nalgebra::Point3::new(0.0, 0.0, 1.0) - nalgebra::Point3::new(0.0, 0.0, 0.0)).norm() < 1e-9);
+        let bad = dir.path().join("bad.toml");
+        std::fs::write(&bad, "translation_mm = [0.0, 0.0]\n").expect("write the bad file");
+        let e = format!("{:#}", read_base_from_camera(&bad).err().map(|e| format!("{e:#}")).unwrap_or_default());
+        assert!(e.contains("bad.toml") && e.contains("quaternion_wxyz"), "{e}");
+        let eih = dir.path().join("eih.toml");
+        std::fs::write(
+            &eih,
+            "mode = \"eye-in-hand\"\ntransform = \"flange_from_camera\"\n\n[flange_from_camera]\n\
+             translation_mm = [0.0, 0.0, 100.0]\nquaternion_wxyz = [1.0, 0.0, 0.0, 0.0]\n\
+             rotation_row_major = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\n",
+        )
+        .expect("write the eye-in-hand file");
+        let e = read_base_from_camera(&eih).err().map(|e| format!("{e:#}")).unwrap_or_default();
+        assert!(e.contains("eye-in-hand"), "{e}");
+    }
+}

@@ -1,0 +1,37 @@
+//! # zerobp-pipeline: the pose method of one frame
+//!
+//! Depth frame + prepared part + parameters in; verified pose candidates and
+//! the chosen pick (or a NoPick reason) out. This is the method itself —
+//! bin, segmentation, the two registration passes through one backend seam,
+//! near-symmetric twins, verification, duplicate suppression, grasp choice
+//! — shared by `zerobp estimate`, the daemon, the benchmarks and the tests.
+//!
+//! The key decision: **no files, environment or clock.** Everything that
+//! touches the world (mesh files, the model store, the camera, ONNX Runtime
+//! sessions, timing) stays with the caller and is handed in as plain data;
+//! the only threads are scoped ones that end before a call returns, and a
+//! cancelled cycle is stopped cooperatively through a `should_stop` poll.
+//! Clippy enforces it (`pipeline/clippy.toml`, denied here), and the crate
+//! is built for aarch64 like `zerobp-core`.
+//!
+//! | module | what |
+//! |---|---|
+//! | [`params`] | every tunable, documented, with defaults; TOML-overridable |
+//! | [`part`] | a part ready for registration; the backend chosen once at load |
+//! | [`frame`] | bin localisation and segmentation of one frame |
+//! | [`passes`] | the two registration passes, near-symmetric twins, verification |
+//! | [`pick`] | one frame to one pick: candidates → grasp in the base frame, or NoPick |
+
+#![deny(clippy::disallowed_methods, clippy::disallowed_types)]
+
+pub mod frame;
+pub mod params;
+pub mod part;
+pub mod passes;
+pub mod pick;
+
+pub use frame::{min_segment_pixels, segment_frame};
+pub use params::PipelineParams;
+pub use part::{Backend, PartError, PartModel, PreparedPart};
+pub use passes::{Candidate, Registered, register_segments};
+pub use pick::{CycleFrame, FramePick, NoPick, PickSettings, PickablePart, Stage, pick_in_frame};

@@ -1,0 +1,215 @@
+//! The method's tunables, in one place with their defaults.
+//!
+//! Every threshold, budget and voxel fraction the pipeline uses is a field
+//! here, documented where it is defined. `zerobp estimate --print-params`
+//! prints the defaults as TOML and `--params FILE` (or the daemon's
+//! `[estimator] params`) overrides any subset of them, so an experiment
+//! needs no rebuild. Unknown keys are errors: a misspelt key never silently
+//! leaves the default in place.
+
+use serde::{Deserialize, Serialize};
+use zerobp_core::frame::bin::BinParams;
+use zerobp_core::frame::segment::SegmentParams;
+use zerobp_core::registration::pac::PacParams;
+
+/// Everything the pipeline can be tuned by.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineParams {
+    /// Bin localisation.
+    pub bin: BinParams,
+    /// Region growing and boundary splits.
+    pub segment: SegmentParams,
+    /// The handcrafted PAC matcher (FPFH backend).
+    pub pac: PacParams,
+    /// How many registrations a frame gets, and on how many threads.
+    pub budget: Budget,
+    /// The second registration pass: merges, remainders, splits.
+    pub second_pass: SecondPass,
+    /// Near-symmetric twins: found at load time, settled per pose.
+    pub twins: Twins,
+    /// Verification and duplicate suppression.
+    pub verify: Verify,
+}
+
+/// How many registrations a frame gets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Budget {
+    /// Segments registered in the first pass (largest first).
+    pub max_instances: usize,
+    /// Further registrations of the second pass (0 = first pass only).
+    pub max_second_pass: usize,
+    /// Registration threads (backends that allow it; the learned backend
+    /// runs one at a time with its own intra-op threads). 0 = one, the
+    /// caller resolves "one per core".
+    pub threads: usize,
+    /// The smallest segment worth registering, as a fraction of the part's
+    /// projected bounding square (diameter²) at the bin floor's depth.
+    pub min_segment_frac: f64,
+}
+
+impl Default for Budget {
+    fn default() -> Self {
+        Self { max_instances: 12, max_second_pass: 6, threads: 1, min_segment_frac: 0.02 }
+    }
+}
+
+impl Budget {
+    /// `max_instances` first-pass segments and half as many second-pass
+    /// registrations (the daemon's `cycle.max_instances`).
+    pub fn for_instances(max_instances: usize) -> Self {
+        Self { max_instances, max_second_pass: max_instances.div_ceil(2), ..Self::default() }
+    }
+}
+
+/// The second pass repairs the segmentation with the first pass's poses.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SecondPass {
+    /// Only poses scoring at least this explain other segments.
+    pub believable_score: f64,
+    /// A pixel is explained by a pose within this fraction of the diameter
+    /// of the posed model surface.
+    pub explain_tol_frac: f64,
+    /// Segments whose centroid is farther than this many diameters from a
+    /// pose are not its fragments.
+    pub reach_diameters: f64,
+    /// Every n-th pixel of a candidate fragment is probed.
+    pub fragment_probe_stride: usize,
+    /// A segment is a pose's fragment when at least this share of its
+    /// probed pixels is explained.
+    pub fragment_share: f64,
+    /// What a pose leaves of its own segment is registered when a connected
+    /// piece holds at least this share of the pixels the pose explains…
+    pub remainder_share: f64,
+    /// …and at least this many pixels.
+    pub remainder_min_pixels: usize,
+    /// A first-pass pose scoring below this failed: its segment is split at
+    /// its boundaries.
+    pub failed_score: f64,
+    /// The largest pieces of such a split that are registered.
+    pub pieces_per_split: usize,
+}
+
+impl Default for SecondPass {
+    fn default() -> Self {
+        Self {
+            believable_score: 0.3,
+            explain_tol_frac: 0.05,
+            reach_diameters: 1.0,
+            fragment_probe_stride: 4,
+            fragment_share: 0.6,
+            remainder_share: 0.2,
+            remainder_min_pixels: 150,
+            failed_score: 0.15,
+            pieces_per_split: 2,
+        }
+    }
+}
+
+/// One loose symmetry test of the twin search: `quantile` of the surface
+/// within `tolerance_frac` of the diameter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LooseTest {
+    pub tolerance_frac: f64,
+    pub quantile: f64,
+}
+
+/// Near-symmetric twins: rotations that map most of the surface onto
+/// itself without being symmetries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Twins {
+    /// The loose tests at load time (a rotation passing any is a twin).
+    pub loose: Vec<LooseTest>,
+    /// Highest order of the cyclic groups searched.
+    pub max_order: u32,
+    /// Probe and reference samples of the loose tests.
+    pub probe_points: usize,
+    pub reference_points: usize,
+    /// Agreement tolerance when a twin is judged: this fraction of the
+    /// diameter, at least `judge_tol_min_m`.
+    pub judge_tol_frac: f64,
+    pub judge_tol_min_m: f64,
+    /// Model surface facing the camera within this cosine of the viewing
+    /// ray is judged against the depth (0.34 ≈ 70°).
+    pub judge_min_facing_cos: f64,
+    /// Segment points probed when a twin is judged.
+    pub judge_probe_points: usize,
+    /// Each twin is settled by ICP on a voxel grid of this fraction of the
+    /// diameter…
+    pub icp_voxel_frac: f64,
+    /// …with correspondences up to this fraction of the diameter.
+    pub icp_correspondence_frac: f64,
+}
+
+impl Default for Twins {
+    fn default() -> Self {
+        Self {
+            loose: vec![
+                LooseTest { tolerance_frac: 0.03, quantile: 0.9 },
+                LooseTest { tolerance_frac: 0.05, quantile: 0.8 },
+            ],
+            max_order: 12,
+            probe_points: 600,
+            reference_points: 8000,
+            judge_tol_frac: 0.01,
+            judge_tol_min_m: 0.001,
+            judge_min_facing_cos: 0.34,
+            judge_probe_points: 3000,
+            icp_voxel_frac: 0.045,
+            icp_correspondence_frac: 0.05,
+        }
+    }
+}
+
+/// Verification against the depth, and duplicate suppression.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Verify {
+    /// Agreement tolerance: this fraction of the diameter, at least
+    /// `tol_min_m`.
+    pub tol_frac: f64,
+    pub tol_min_m: f64,
+    /// Two poses closer than this fraction of the diameter…
+    pub duplicate_translation_frac: f64,
+    /// …and this rotation (radians, symmetry-aware) are one instance.
+    pub duplicate_rotation_rad: f64,
+}
+
+impl Default for Verify {
+    fn default() -> Self {
+        Self { tol_frac: 0.02, tol_min_m: 0.002, duplicate_translation_frac: 0.1, duplicate_rotation_rad: 0.5 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_what_the_struct_documents() {
+        let p = PipelineParams::default();
+        assert_eq!(p.budget.max_instances, 12);
+        assert_eq!(p.second_pass.failed_score, 0.15);
+        assert_eq!(p.twins.loose.len(), 2);
+    }
+
+    #[test]
+    fn a_toml_file_overrides_only_what_it_names_and_rejects_typos() {
+        let p: PipelineParams =
+            toml::from_str("[second_pass]\nfailed_score = 0.2\n\n[pac]\ntop_k = 32\n").expect("partial file");
+        assert_eq!((p.second_pass.failed_score, p.pac.top_k), (0.2, 32));
+        let d = PipelineParams::default();
+        assert_eq!((p.second_pass.believable_score, p.pac.hypotheses, &p.twins), (0.3, d.pac.hypotheses, &d.twins));
+        let e = toml::from_str::<PipelineParams>("[second_pass]\nfailed_scor = 0.2\n").expect_err("typo");
+        assert!(e.to_string().contains("failed_scor"), "{e}");
+        let e = toml::from_str::<PipelineParams>("[pac]\ntopk = 3\n").expect_err("typo in a core struct");
+        assert!(e.to_string().contains("topk"), "{e}");
+        // What --print-params prints reads back as the same parameters.
+        let text = toml::to_string(&d).expect("print");
+        assert_eq!(toml::from_str::<PipelineParams>(&text).expect("read back"), d);
+    }
+}

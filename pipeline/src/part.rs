@@ -1,0 +1,245 @@
+//! A part ready for registration: its surface at two resolutions, its
+//! symmetries and near-symmetric twins, and the one registration backend
+//! chosen for it when it was loaded.
+
+use std::sync::Arc;
+
+use nalgebra::{Point3, Vector3};
+use serde::{Deserialize, Serialize};
+use zerobp_core::geometry::mesh::TriMesh;
+use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns};
+use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::registration::pac::{
+    DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, PacResult, Precomputed, Registrar,
+    RegistrationError, fpfh_cache_version,
+};
+use zerobp_learned::{LearnedModel, LearnedParams, LearnedRegistrar, PacGraphs};
+
+use crate::params::{PipelineParams, Twins};
+
+/// Which registration backend serves the parts (config `estimator.backend`,
+/// CLI `--backend`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// Handcrafted FPFH descriptors with position-aware reweighting.
+    #[default]
+    Fpfh,
+    /// The learned PAC network, fp32 graphs.
+    Learned,
+    /// The learned PAC network, static-QDQ int8 graphs.
+    LearnedInt8,
+}
+
+impl Backend {
+    /// The name used in the config and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Backend::Fpfh => "fpfh",
+            Backend::Learned => "learned",
+            Backend::LearnedInt8 => "learned-int8",
+        }
+    }
+
+    /// The learned network's precision, for the learned backends.
+    pub fn precision(self) -> Option<zerobp_learned::Precision> {
+        match self {
+            Backend::Fpfh => None,
+            Backend::Learned => Some(zerobp_learned::Precision::Fp32),
+            Backend::LearnedInt8 => Some(zerobp_learned::Precision::Int8),
+        }
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fpfh" => Ok(Backend::Fpfh),
+            "learned" => Ok(Backend::Learned),
+            "learned-int8" => Ok(Backend::LearnedInt8),
+            other => Err(format!("unknown backend \"{other}\": use \"fpfh\", \"learned\" or \"learned-int8\"")),
+        }
+    }
+}
+
+/// What the pipeline needs of a prepared CAD model (the store's body, or a
+/// mesh prepared on the fly): plain data, no files.
+#[derive(Debug, Clone, Copy)]
+pub struct PreparedPart<'a> {
+    /// Dense surface samples and their outward unit normals (model frame, metres).
+    pub samples: &'a [Point3<f64>],
+    pub normals: &'a [Vector3<f64>],
+    pub diameter_m: f64,
+    pub symmetries: &'a Symmetries,
+    /// The validated mesh, for the near-symmetry search (none: no twins).
+    pub mesh: Option<&'a TriMesh>,
+    /// Descriptor blocks cached with the model (FPFH, learned backbone).
+    pub descriptors: &'a [DescriptorBlock],
+}
+
+/// Why a part cannot be registered.
+#[derive(Debug, thiserror::Error)]
+pub enum PartError {
+    #[error("PAC model of {part}: {source}")]
+    Pac { part: String, source: PacError },
+    #[error("learned model of {part}: {source}")]
+    Learned { part: String, source: zerobp_learned::LearnedError },
+}
+
+/// The learned network, and the FPFH backend when it fails on an instance
+/// (a segment too large for its fixed sizes, degenerate correspondences).
+#[derive(Debug)]
+struct WithFallback {
+    primary: LearnedRegistrar,
+    fallback: Arc<FpfhRegistrar>,
+}
+
+impl Registrar for WithFallback {
+    fn name(&self) -> &str {
+        self.primary.name()
+    }
+
+    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
+        self.primary.register(scene_points).or_else(|e| {
+            tracing::debug!(error = %e, "learned registration failed, using FPFH");
+            self.fallback.register(scene_points)
+        })
+    }
+
+    fn concurrent(&self) -> bool {
+        self.primary.concurrent()
+    }
+}
+
+/// A part ready for registration.
+#[derive(Debug)]
+pub struct PartModel {
+    /// The backend chosen at load: FPFH, or the learned network with FPFH
+    /// as its per-instance fallback.
+    pub registrar: Box<dyn Registrar>,
+    /// Fine points and normals in the model frame, metres: for verification
+    /// and overlays.
+    pub points: Vec<Point3<f64>>,
+    pub normals: Vec<Vector3<f64>>,
+    /// k-d tree over `points`.
+    pub tree: KdTree3,
+    /// The dense surface samples (model frame): the fine check that tells a
+    /// pose from its near-symmetric twin.
+    pub dense_points: Vec<Point3<f64>>,
+    pub dense_normals: Vec<Vector3<f64>>,
+    pub dense_tree: KdTree3,
+    /// Rotations (`model_from_model`) that map most of the surface onto
+    /// itself without being symmetries: a hole or a boss on one side only.
+    /// A registered pose is checked against each of these twins.
+    pub near_symmetries: Vec<Rigid3>,
+    pub diameter_m: f64,
+    pub symmetries: Symmetries,
+    /// The FPFH side, kept for the learned backend's fallback.
+    fpfh: Arc<FpfhRegistrar>,
+}
+
+#[derive(Debug)]
+struct SharedFpfh(Arc<FpfhRegistrar>);
+
+impl Registrar for SharedFpfh {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
+        self.0.register(scene_points)
+    }
+}
+
+impl PartModel {
+    /// The part with the FPFH backend. `what` names it in errors and logs.
+    pub fn new(part: &PreparedPart<'_>, params: &PipelineParams, what: &str) -> Result<Self, PartError> {
+        // The store caches the CAD side's FPFH descriptors at prepare time.
+        let version = fpfh_cache_version(&params.pac);
+        let cached: Vec<Vec<f32>> = part
+            .descriptors
+            .iter()
+            .find(|b| b.backend == "fpfh" && b.backend_version == version && b.dim > 0)
+            .map(|b| b.data.chunks(b.dim as usize).map(<[f32]>::to_vec).collect())
+            .unwrap_or_default();
+        let backend = Precomputed { inner: &FpfhBackend, rows: &cached };
+        let pac = PacModel::new(part.samples, part.normals, part.diameter_m, &backend, &params.pac)
+            .map_err(|source| PartError::Pac { part: what.to_string(), source })?;
+        let points = pac.fine_points_in_model();
+        let normals = pac.fine_normals().to_vec();
+        let near_symmetries = part.mesh.map(|m| near_symmetries(m, part.symmetries, &params.twins)).unwrap_or_default();
+        tracing::info!(part = %what, near_symmetries = near_symmetries.len(), "registration model ready");
+        let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
+        Ok(Self {
+            registrar: Box::new(SharedFpfh(fpfh.clone())),
+            tree: KdTree3::new(&points),
+            dense_tree: KdTree3::new(part.samples),
+            dense_points: part.samples.to_vec(),
+            dense_normals: part.normals.to_vec(),
+            near_symmetries,
+            points,
+            normals,
+            diameter_m: part.diameter_m,
+            symmetries: part.symmetries.clone(),
+            fpfh,
+        })
+    }
+
+    /// Switches the part to the learned network (its backbone features from
+    /// the part's cached blocks when they were made by this network, else
+    /// computed now), FPFH staying the fallback per instance. An error
+    /// leaves the part on FPFH.
+    pub fn use_learned(
+        &mut self,
+        graphs: &Arc<PacGraphs>,
+        part: &PreparedPart<'_>,
+        what: &str,
+    ) -> Result<(), PartError> {
+        let params = LearnedParams::default();
+        let model =
+            LearnedModel::with_cache(graphs, part.samples, part.normals, part.diameter_m, &params, part.descriptors)
+                .map_err(|source| PartError::Learned { part: what.to_string(), source })?;
+        let primary = LearnedRegistrar::new(graphs.clone(), model, params);
+        self.registrar = Box::new(WithFallback { primary, fallback: self.fpfh.clone() });
+        Ok(())
+    }
+
+    /// The backend serving this part.
+    pub fn backend_name(&self) -> &str {
+        self.registrar.name()
+    }
+}
+
+/// The rotations of `mesh` that pass one of the loose symmetry tests of
+/// `twins` but are not among its `exact` symmetries.
+pub fn near_symmetries(mesh: &TriMesh, exact: &Symmetries, twins: &Twins) -> Vec<Rigid3> {
+    if !exact.continuous.is_empty() {
+        return Vec::new();
+    }
+    let mut out: Vec<Rigid3> = Vec::new();
+    for t in &twins.loose {
+        let loose = SymmetryParams {
+            tolerance_frac: t.tolerance_frac,
+            quantile: t.quantile,
+            max_order: twins.max_order,
+            probe_points: twins.probe_points,
+            reference_points: twins.reference_points,
+            ..Default::default()
+        };
+        let found = detect_symmetries(mesh, &loose).discrete;
+        for s in found.into_iter().chain(principal_turns(mesh, &loose)) {
+            let known = |e: &Rigid3| e.rotation.angle_to(&s.rotation) < 0.05;
+            if !exact.discrete.iter().any(known) && !out.iter().any(known) {
+                out.push(s);
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,579 @@
+//! The two registration passes over a frame's segments.
+//!
+//! Zero-shot segmentation errs both ways: a part with a concave crease
+//! splits into fragments, and two parts meeting smoothly stay one segment.
+//! A registered pose says which pixels are the part, so the first pass's
+//! poses repair both: a segment mostly explained by a better-scored pose of
+//! a neighbour is that neighbour's fragment — the two are registered again
+//! as one — and the pixels a good pose leaves unexplained, when they form a
+//! part-sized piece, are registered as a segment of their own. A segment
+//! whose own pose fails verification is split where its boundaries are
+//! mostly concave ([`split_by_boundaries`]) and its largest pieces are
+//! registered.
+
+use nalgebra::{Point3, Vector3};
+use zerobp_core::frame::depth::DepthFrame;
+use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
+use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing};
+use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
+
+use crate::frame::min_segment_pixels;
+use crate::params::PipelineParams;
+use crate::part::PartModel;
+
+/// A verified pose of one instance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Candidate {
+    pub camera_from_model: Rigid3,
+    /// Verification score × √(inlier fraction), 0..1.
+    pub score: f64,
+}
+
+/// What the passes found in one frame for one part.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Registered {
+    /// The kept candidates, best first (duplicates suppressed).
+    pub candidates: Vec<Candidate>,
+    /// Registrations that returned a pose, both passes.
+    pub registrations: usize,
+    /// First-pass segments registered (the largest `max_instances`).
+    pub first_pass: usize,
+    pub merges: usize,
+    pub remainders: usize,
+    pub splits: usize,
+}
+
+/// `pose` or one of its near-symmetric twins (each settled by ICP on
+/// `points`), whichever agrees best with the frame at the dense samples'
+/// resolution.
+pub fn resolve_near_symmetry(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: Rigid3,
+    params: &PipelineParams,
+) -> Rigid3 {
+    if model.near_symmetries.is_empty() {
+        return pose;
+    }
+    let tw = &params.twins;
+    let fine = (tw.judge_tol_frac * model.diameter_m).max(tw.judge_tol_min_m);
+    // Both ways: the model surface the camera resolves (within 70° of the
+    // viewing ray) must lie on the measured depth or behind an occluder, and
+    // the segment's own points must lie on the model. The first alone cannot
+    // see a boss the twin hides on its far side: the real boss then only
+    // looks like an occluder.
+    let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
+    let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
+    let score = |p: &Rigid3| {
+        let on_model = model.dense_tree.count_within(&probe, &p.inverse(), fine) as f64 / probe.len().max(1) as f64;
+        let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
+        v.score * on_model
+    };
+    let Ok(target) = PlaneTarget::new(&model.points, &model.normals) else { return pose };
+    // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
+    // against 0.484 AR on the dev suite) at 45 % of the ICP time.
+    let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(points, tw.icp_voxel_frac * model.diameter_m) else {
+        return pose;
+    };
+    let icp = IcpParams {
+        max_correspondence_m: tw.icp_correspondence_frac * model.diameter_m,
+        ..IcpParams::for_diameter(model.diameter_m)
+    };
+    let mut best = (pose, score(&pose));
+    for s in &model.near_symmetries {
+        let twin = pose * s;
+        let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
+            .map(|r| r.target_from_source.inverse())
+            .unwrap_or(twin);
+        let sc = score(&twin);
+        if sc > best.1 {
+            best = (twin, sc);
+        }
+    }
+    best.0
+}
+
+/// Registers `pixels` of `df` to `model` and verifies the pose against the
+/// frame: (camera_from_model, score), or `None` when registration fails.
+pub fn register_pixels(
+    df: &DepthFrame,
+    pixels: &[u32],
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Option<(Rigid3, f64)> {
+    let pts: Vec<Point3<f64>> = pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
+    let r = model.registrar.register(&pts).ok()?;
+    let pose = resolve_near_symmetry(df, &pts, model, r.camera_from_model, params);
+    let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+    let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
+    Some((pose, v.score * r.inlier_fraction.sqrt()))
+}
+
+/// `f` over `items` on up to `threads` scoped threads, in order; an item is
+/// skipped (`None`) once `should_stop` says so. The result does not depend
+/// on the thread count.
+pub fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    should_stop: &(dyn Fn() -> bool + Sync),
+    f: &(dyn Fn(&T) -> Option<R> + Sync),
+) -> Vec<Option<R>> {
+    let threads = threads.clamp(1, items.len().max(1));
+    if threads == 1 {
+        return items.iter().map(|t| if should_stop() { None } else { f(t) }).collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<R>>> = items.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if k >= items.len() || should_stop() {
+                        break;
+                    }
+                    let r = f(&items[k]);
+                    *slots[k].lock().unwrap_or_else(std::sync::PoisonError::into_inner) = r;
+                }
+            });
+        }
+    });
+    slots.into_iter().map(|m| m.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner)).collect()
+}
+
+/// The pixels of `pixels` whose points lie on the model surface posed at
+/// `camera_from_model` (within `tol_m` of a fine model point).
+fn explained(df: &DepthFrame, pixels: &[u32], tree: &KdTree3, camera_from_model: &Rigid3, tol_m: f64) -> Vec<bool> {
+    let inv = camera_from_model.inverse();
+    pixels.iter().map(|&i| df.point_at(i as usize).is_some_and(|p| tree.has_within(&(inv * p), tol_m))).collect()
+}
+
+/// 4-connected components of a sorted pixel set, largest first.
+pub fn components(pixels: &[u32], width: u32) -> Vec<Vec<u32>> {
+    let index: std::collections::HashMap<u32, usize> = pixels.iter().enumerate().map(|(k, &p)| (p, k)).collect();
+    let mut label = vec![usize::MAX; pixels.len()];
+    let mut out: Vec<Vec<u32>> = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..pixels.len() {
+        if label[start] != usize::MAX {
+            continue;
+        }
+        let id = out.len();
+        label[start] = id;
+        stack.push(start);
+        let mut comp = Vec::new();
+        while let Some(k) = stack.pop() {
+            let p = pixels[k];
+            comp.push(p);
+            let (u, v) = (p % width, p / width);
+            let neighbours =
+                [(u > 0).then(|| p - 1), (u + 1 < width).then(|| p + 1), (v > 0).then(|| p - width), Some(p + width)];
+            for q in neighbours.into_iter().flatten() {
+                if let Some(&j) = index.get(&q)
+                    && label[j] == usize::MAX
+                {
+                    label[j] = id;
+                    stack.push(j);
+                }
+            }
+        }
+        comp.sort_unstable();
+        out.push(comp);
+    }
+    out.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    out
+}
+
+/// Sorted union of sorted pixel lists.
+pub fn union_sorted(lists: &[&[u32]]) -> Vec<u32> {
+    let mut all: Vec<u32> = lists.iter().flat_map(|l| l.iter().copied()).collect();
+    all.sort_unstable();
+    all.dedup();
+    all
+}
+
+/// Registers the frame's segments to `model` in two passes (see the module
+/// documentation), verifies each pose against the depth and drops
+/// duplicates.
+///
+/// `should_stop` is polled between registrations (a cancelled cycle stops
+/// early).
+pub fn register_segments(
+    df: &DepthFrame,
+    segs: &[Segment],
+    model: &PartModel,
+    params: &PipelineParams,
+    should_stop: &(dyn Fn() -> bool + Sync),
+) -> Registered {
+    let budget = &params.budget;
+    let sp = &params.second_pass;
+    // Every segment may be a fragment; the largest are registered.
+    let first: Vec<&[u32]> = segs.iter().map(|s| s.pixels.as_slice()).collect();
+    let n_first = first.len().min(budget.max_instances);
+    let threads = if model.registrar.concurrent() { budget.threads } else { 1 };
+    let reg = |pixels: &&[u32]| register_pixels(df, pixels, model, params);
+    let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first[..n_first], threads, should_stop, &reg);
+    poses.resize(first.len(), None);
+    let mut registrations = poses.iter().filter(|p| p.is_some()).count();
+
+    let centroids: Vec<Vector3<f64>> = first
+        .iter()
+        .map(|px| {
+            let (sum, n) = px
+                .iter()
+                .filter_map(|&i| df.point_at(i as usize))
+                .fold((Vector3::zeros(), 0usize), |(s, n), p| (s + p.coords, n + 1));
+            sum / n.max(1) as f64
+        })
+        .collect();
+    // Second pass: merges and remainders, from believable poses only.
+    let tol = sp.explain_tol_frac * model.diameter_m;
+    let mut fragment_of: Vec<Option<usize>> = vec![None; first.len()];
+    let mut merged: Vec<Vec<usize>> = vec![Vec::new(); first.len()];
+    let mut remainders: Vec<Vec<u32>> = Vec::new();
+    let mut order: Vec<usize> =
+        (0..first.len()).filter(|&i| poses[i].is_some_and(|p| p.1 >= sp.believable_score)).collect();
+    order.sort_by(|&a, &b| poses[b].map_or(0.0, |p| p.1).total_cmp(&poses[a].map_or(0.0, |p| p.1)));
+    for &i in &order {
+        if fragment_of[i].is_some() || should_stop() {
+            continue;
+        }
+        let (pose, score) = poses[i].unwrap_or((Rigid3::identity(), 0.0));
+        for j in 0..first.len() {
+            if j == i || fragment_of[j].is_some() || poses[j].is_some_and(|p| p.1 >= score) {
+                continue;
+            }
+            // Only segments within reach of the part, probed sparsely.
+            if (centroids[j] - pose.translation.vector).norm() > sp.reach_diameters * model.diameter_m {
+                continue;
+            }
+            let probe: Vec<u32> = first[j].iter().step_by(sp.fragment_probe_stride.max(1)).copied().collect();
+            let e = explained(df, &probe, &model.tree, &pose, tol);
+            if e.iter().filter(|&&x| x).count() as f64 >= sp.fragment_share * e.len() as f64 {
+                fragment_of[j] = Some(i);
+                merged[i].push(j);
+            }
+        }
+        // What the pose leaves of its own segment, in connected pieces of at
+        // least a share of the pixels the pose explains.
+        let e = explained(df, first[i], &model.tree, &pose, tol);
+        let n_explained = e.iter().filter(|&&x| x).count();
+        let rest: Vec<u32> = first[i].iter().zip(&e).filter(|&(_, &x)| !x).map(|(&p, _)| p).collect();
+        for c in components(&rest, df.width()) {
+            if c.len() as f64 >= sp.remainder_share * n_explained as f64 && c.len() >= sp.remainder_min_pixels {
+                remainders.push(c);
+            }
+        }
+    }
+    // A segment no pose explains (its own registration failed
+    // verification) may join several parts: split at its boundaries, while
+    // the second pass has room after the merges and remainders.
+    let room =
+        budget.max_second_pass.saturating_sub(merged.iter().filter(|m| !m.is_empty()).count() + remainders.len());
+    let mut splits: Vec<Vec<u32>> = Vec::new();
+    for i in 0..n_first {
+        if splits.len() >= room || should_stop() {
+            break;
+        }
+        if fragment_of[i].is_some() || poses[i].is_some_and(|p| p.1 >= sp.failed_score) {
+            continue;
+        }
+        let seg_params = SegmentParams {
+            min_pixels: min_segment_pixels(
+                df,
+                model.diameter_m,
+                segs[i].mean_depth_m,
+                params.segment.min_pixels,
+                budget.min_segment_frac,
+            ),
+            ..params.segment
+        };
+        let pieces = split_by_boundaries(df, first[i], &seg_params);
+        if pieces.len() >= 2 {
+            splits.extend(pieces.into_iter().take(sp.pieces_per_split).map(|p| p.pixels));
+        }
+    }
+    // Each merge competes with the pose it grew from; remainders are new.
+    let mut second: Vec<(Option<usize>, Vec<u32>)> = Vec::new();
+    for (i, m) in merged.iter().enumerate() {
+        if !m.is_empty() {
+            let mut lists: Vec<&[u32]> = vec![first[i]];
+            lists.extend(m.iter().map(|&j| first[j]));
+            second.push((Some(i), union_sorted(&lists)));
+        }
+    }
+    let merges = second.len();
+    let n_remainders = remainders.len();
+    let n_splits = splits.len();
+    second.extend(remainders.into_iter().map(|r| (None, r)));
+    second.extend(splits.into_iter().map(|r| (None, r)));
+    second.truncate(budget.max_second_pass);
+    let reg2 = |s: &(Option<usize>, Vec<u32>)| register_pixels(df, &s.1, model, params);
+    let again = par_map(&second, threads, should_stop, &reg2);
+    registrations += again.iter().filter(|p| p.is_some()).count();
+    // A fragment's own pose gives way once its merge was registered.
+    for (j, f) in fragment_of.iter().enumerate() {
+        if f.is_some_and(|i| second.iter().any(|s| s.0 == Some(i))) {
+            poses[j] = None;
+        }
+    }
+    for ((grown_from, _), r) in second.iter().zip(again) {
+        let Some(r) = r else { continue };
+        match grown_from {
+            Some(i) if poses[*i].is_some_and(|p| p.1 >= r.1) => {}
+            Some(i) => poses[*i] = Some(r),
+            None => poses.push(Some(r)),
+        }
+    }
+    tracing::debug!(
+        segments = first.len(),
+        registered = n_first,
+        merges,
+        remainders = n_remainders,
+        splits = n_splits,
+        second_pass = second.len(),
+        "registration passes"
+    );
+    let poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
+    let keep = suppress_duplicates(
+        &poses,
+        params.verify.duplicate_translation_frac * model.diameter_m,
+        params.verify.duplicate_rotation_rad,
+        !model.symmetries.continuous.is_empty(),
+        &model.symmetries.discrete,
+    );
+    let mut candidates: Vec<Candidate> =
+        keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
+    candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+    Registered { candidates, registrations, first_pass: n_first, merges, remainders: n_remainders, splits: n_splits }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Translation3, UnitQuaternion};
+    use zerobp_core::geometry::camera::Intrinsics;
+    use zerobp_core::geometry::mesh::TriMesh;
+    use zerobp_core::geometry::symmetry::{SymmetryParams, detect_symmetries};
+    use zerobp_core::registration::pac::{DescriptorBlock, Registrar, RegistrationError};
+
+    use super::*;
+    use crate::part::PreparedPart;
+
+    fn mm(x: f64, y: f64, z: f64) -> Point3<f64> {
+        Point3::new(x / 1000.0, y / 1000.0, z / 1000.0)
+    }
+
+    /// A 60 × 40 × 8 mm plate with a 10 mm boss on one side, off centre: its
+    /// half turns map almost all of the surface onto itself.
+    fn plate_with_boss() -> TriMesh {
+        TriMesh::cuboid(mm(-30.0, -20.0, -4.0), mm(30.0, 20.0, 4.0))
+            .merged(&TriMesh::cuboid(mm(10.0, -5.0, 4.0), mm(20.0, 5.0, 10.0)))
+    }
+
+    /// An L-bracket with a boss: no rotational symmetry, 8 cm across.
+    fn bracket() -> TriMesh {
+        TriMesh::cuboid(mm(0.0, 0.0, 0.0), mm(80.0, 40.0, 6.0))
+            .merged(&TriMesh::cuboid(mm(0.0, 0.0, 0.0), mm(6.0, 40.0, 50.0)))
+            .merged(&TriMesh::cuboid(mm(50.0, 10.0, 6.0), mm(65.0, 20.0, 20.0)))
+    }
+
+    fn model_of(mesh: &TriMesh) -> PartModel {
+        let s = mesh.sample_surface(20_000, 7);
+        let symmetries = detect_symmetries(mesh, &SymmetryParams::default());
+        let no_blocks: [DescriptorBlock; 0] = [];
+        let view = PreparedPart {
+            samples: &s.points,
+            normals: &s.normals,
+            diameter_m: mesh.diameter(),
+            symmetries: &symmetries,
+            mesh: Some(mesh),
+            descriptors: &no_blocks,
+        };
+        PartModel::new(&view, &PipelineParams::default(), "test part").expect("model")
+    }
+
+    /// A noise-free depth frame of `parts` (mesh, camera_from_model) by
+    /// splatting dense surface samples into a z-buffer, and each pixel's
+    /// part (index + 1; 0 = background).
+    fn render(parts: &[(&TriMesh, Rigid3)]) -> (DepthFrame, Vec<u8>) {
+        let (w, h) = (320u32, 240u32);
+        let k = Intrinsics { width: w, height: h, fx: 600.0, fy: 600.0, cx: 160.0, cy: 120.0 };
+        let mut z = vec![0f32; (w * h) as usize];
+        let mut owner = vec![0u8; (w * h) as usize];
+        for (n, (mesh, pose)) in parts.iter().enumerate() {
+            for p in mesh.sample_surface(400_000, 3).points {
+                let pc = pose * p;
+                let Some(px) = k.project(&pc) else { continue };
+                let (u, v) = (px.x.round(), px.y.round());
+                if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                    continue;
+                }
+                let i = v as usize * w as usize + u as usize;
+                if z[i] == 0.0 || (pc.z as f32) < z[i] {
+                    z[i] = pc.z as f32;
+                    owner[i] = n as u8 + 1;
+                }
+            }
+        }
+        (DepthFrame::try_new(k, z).expect("valid depth"), owner)
+    }
+
+    fn close(a: &Rigid3, b: &Rigid3, deg: f64, mm: f64) -> bool {
+        a.rotation.angle_to(&b.rotation).to_degrees() < deg
+            && (a.translation.vector - b.translation.vector).norm() * 1000.0 < mm
+    }
+
+    #[test]
+    fn a_flipped_twin_is_turned_back() {
+        let mesh = plate_with_boss();
+        let model = model_of(&mesh);
+        assert!(!model.near_symmetries.is_empty(), "the half turns of the plate are near-symmetries");
+        let truth = Rigid3::from_parts(
+            Translation3::new(0.01, -0.005, 0.4),
+            // Boss side towards the camera (model +z against the optical axis).
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI + 0.3, -0.2, 0.4),
+        );
+        let (df, _) = render(&[(&mesh, truth)]);
+        let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        let params = PipelineParams::default();
+        for twin in &model.near_symmetries {
+            let resolved = resolve_near_symmetry(&df, &points, &model, truth * twin, &params);
+            assert!(close(&resolved, &truth, 3.0, 2.0), "from a twin: {resolved:?}");
+        }
+        // The right pose stays.
+        let kept = resolve_near_symmetry(&df, &points, &model, truth, &params);
+        assert!(close(&kept, &truth, 3.0, 2.0));
+    }
+
+    /// Two brackets side by side; the first is cut into a large and a small
+    /// fragment, as a concave crease cuts a part in the segmentation.
+    fn two_brackets_one_cut() -> (DepthFrame, Vec<Segment>, PartModel, [Rigid3; 2], Vec<usize>) {
+        let mesh = bracket();
+        let truths = [
+            Rigid3::new(Vector3::new(-0.05, 0.0, 0.45), Vector3::new(0.3, 2.6, -0.4)),
+            Rigid3::new(Vector3::new(0.06, 0.01, 0.45), Vector3::new(-1.1, 0.3, 0.8)),
+        ];
+        let (df, owner) = render(&[(&mesh, truths[0]), (&mesh, truths[1])]);
+        let of = |n: u8| -> Vec<u32> { (0..owner.len()).filter(|&i| owner[i] == n).map(|i| i as u32).collect() };
+        let first = of(1);
+        let views = vec![first.len(), of(2).len()];
+        // Cut the first part by image column: 70 % and 30 % of its pixels.
+        let mut cols: Vec<u32> = first.iter().map(|&i| i % df.width()).collect();
+        cols.sort_unstable();
+        let cut = cols[cols.len() * 7 / 10];
+        let (big, small): (Vec<u32>, Vec<u32>) = first.iter().partition(|&&i| i % df.width() < cut);
+        let mut segs: Vec<Segment> = [big, of(2), small].into_iter().map(|px| Segment::from_pixels(&df, px)).collect();
+        segs.sort_by_key(|s| std::cmp::Reverse(s.pixels.len()));
+        (df, segs, model_of(&mesh), truths, views)
+    }
+
+    /// A backend that knows the truth: the pose of the part nearest to the
+    /// instance, with the instance's share of that part's view as its
+    /// inlier fraction — so the passes' logic is tested apart from any
+    /// descriptor's accuracy.
+    #[derive(Debug)]
+    struct Oracle {
+        truths: Vec<Rigid3>,
+        centroid_in_model: Point3<f64>,
+        full_view: Vec<usize>,
+    }
+
+    impl Registrar for Oracle {
+        fn name(&self) -> &str {
+            "oracle"
+        }
+        fn register(
+            &self,
+            pts: &[Point3<f64>],
+        ) -> Result<zerobp_core::registration::pac::PacResult, RegistrationError> {
+            let c = pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / pts.len().max(1) as f64;
+            let (k, pose) = self
+                .truths
+                .iter()
+                .enumerate()
+                .min_by(|a, b| {
+                    let d = |t: &Rigid3| ((t * self.centroid_in_model).coords - c).norm();
+                    d(a.1).total_cmp(&d(b.1))
+                })
+                .ok_or("no truth")?;
+            let share = (pts.len() as f64 / self.full_view[k] as f64).min(1.0);
+            Ok(zerobp_core::registration::pac::PacResult {
+                camera_from_model: *pose,
+                inliers: pts.len(),
+                inlier_fraction: share,
+                icp: None,
+            })
+        }
+    }
+
+    #[test]
+    fn the_second_pass_merges_a_fragment_with_the_pose_that_explains_it() {
+        let (df, segs, mut model, truths, full_view) = two_brackets_one_cut();
+        let centroid_in_model = Point3::from(
+            model.dense_points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / model.dense_points.len() as f64,
+        );
+        model.registrar = Box::new(Oracle { truths: truths.to_vec(), centroid_in_model, full_view });
+        let params = PipelineParams::default();
+        let r = register_segments(&df, &segs, &model, &params, &|| false);
+        assert_eq!(r.first_pass, 3, "{r:?}");
+        assert_eq!(r.merges, 1, "the fragments of the cut part are merged: {r:?}");
+        // One candidate per part: the fragment's own pose gave way to the merge.
+        assert_eq!(r.candidates.len(), 2, "{r:?}");
+        for t in &truths {
+            assert!(r.candidates.iter().any(|c| close(&c.camera_from_model, t, 0.1, 0.1)), "{r:?}");
+        }
+        // First pass only: the two fragments are two candidates of one part,
+        // and suppression keeps the better one.
+        let mut first_only = params.clone();
+        first_only.budget.max_second_pass = 0;
+        let r0 = register_segments(&df, &segs, &model, &first_only, &|| false);
+        assert_eq!((r0.merges, r0.registrations, r0.candidates.len()), (1, 3, 2), "{r0:?}");
+        // The merge scores higher than the larger fragment alone.
+        let best = |r: &Registered| r.candidates.iter().map(|c| c.score).fold(0.0, f64::max);
+        assert!(best(&r) >= best(&r0), "{r:?} {r0:?}");
+    }
+
+    #[test]
+    fn the_poses_do_not_depend_on_the_thread_count() {
+        let (df, segs, model, ..) = two_brackets_one_cut();
+        let run = |threads| {
+            let mut p = PipelineParams::default();
+            p.budget.threads = threads;
+            register_segments(&df, &segs, &model, &p, &|| false)
+        };
+        let one = run(1);
+        assert!(!one.candidates.is_empty());
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
+    }
+
+    #[test]
+    fn a_stopped_cycle_registers_nothing() {
+        let (df, segs, model, ..) = two_brackets_one_cut();
+        let r = register_segments(&df, &segs, &model, &PipelineParams::default(), &|| true);
+        assert_eq!((r.registrations, r.candidates.len()), (0, 0));
+    }
+
+    #[test]
+    fn components_are_four_connected_and_largest_first() {
+        // Width 10: a 2 × 2 block at (0, 0) and a 3-pixel row at (5..8, 3);
+        // pixel 9 (end of row 0) does not join 10 (start of row 1).
+        let mut pixels = vec![0, 1, 10, 11, 35, 36, 37, 9];
+        pixels.sort_unstable();
+        let c = components(&pixels, 10);
+        assert_eq!(c, vec![vec![0, 1, 10, 11], vec![35, 36, 37], vec![9]]);
+        assert_eq!(union_sorted(&[&[1, 3, 5], &[2, 3, 9]]), vec![1, 2, 3, 5, 9]);
+    }
+
+    #[test]
+    fn par_map_keeps_order_and_stops() {
+        let items: Vec<u32> = (0..50).collect();
+        let out = par_map(&items, 3, &|| false, &|x: &u32| Some(x * 2));
+        assert_eq!(out, items.iter().map(|x| Some(x * 2)).collect::<Vec<_>>());
+        let none = par_map(&items, 2, &|| true, &|x: &u32| Some(*x));
+        assert!(none.iter().all(Option::is_none));
+    }
+}
