@@ -110,7 +110,15 @@ impl PacEstimator {
             store,
             configured: parts.clone(),
             parts,
-            params: PipelineParams::default(),
+            // The daemon's default budget (cycle.max_instances = 8), one
+            // registration thread per core.
+            params: PipelineParams {
+                budget: zerobp_pipeline::params::Budget {
+                    threads: crate::paths::default_threads(),
+                    ..zerobp_pipeline::params::Budget::for_instances(8)
+                },
+                ..PipelineParams::default()
+            },
             base,
             calibrated_bin: false,
             overlay_dir: None,
