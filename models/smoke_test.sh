@@ -51,6 +51,9 @@ done
 test -s "$WORK/art/manifest.json"
 
 echo "== parity (onnxruntime fp32 vs PyTorch, int8 vs fp32)"
+# --quant-report-only: the int8 similarity and end-to-end numbers of a 6-step net are only reported.
+# The int8/dyn8 descriptor cosine is still checked, at the documented bound (0.95, bounds.py; this
+# tiny net measured 0.986-0.999), so no looser --int8-min-cos is passed.
 "$PY" -m zerobp_pac.parity --config "$WORK/smoke.toml" --checkpoint "$WORK/run/last.pt" \
     --artifacts "$WORK/art" --golden "$WORK/golden" --pairs 2 --quant-report-only 2>&1 | { grep -v '^WARNING' || true; }
 "$PY" -m zerobp_pac.check_golden --artifacts "$WORK/art" --golden "$WORK/golden" --fp32-only 2>&1 | { grep -v '^WARNING' || true; }

@@ -1,8 +1,10 @@
 //! Rust + ort against the golden I/O of the Python export (models/IO.md,
-//! "Golden I/O"): fp32 within max |Δ| / max(1, max |ref|) ≤ 2e-4 on the
-//! real rows; int8 against fp32 on the same inputs within the measured
-//! bounds below; and the whole learned registration on the golden pair's
-//! padded inputs running end to end.
+//! "Golden I/O": `backbone_scene`, `pa_layer1`, `pa_layer2`, `pa_layer3`,
+//! `fine_scene`): fp32 within max |Δ| / max(1, max |ref|) ≤ 2e-4 on the
+//! real rows, every PA layer's golden outputs far from the other layers'
+//! graphs (so a swapped layer fails); int8 against fp32 on the same inputs
+//! within the measured bounds below; and the whole learned registration on
+//! the golden pair's padded inputs running end to end.
 //!
 //! Artifacts: the committed `models/manifest.json` + `models/golden/io/`,
 //! else `target/learned-dev/` (learned/export-dev.sh), else the test prints
@@ -95,16 +97,25 @@ impl Golden {
         self.index["real"][side][stage].as_u64().expect("real") as usize
     }
 
+    /// The `inputs` or `outputs` object of one graph; a golden set without
+    /// the graph is a failure (older exports wrote only `pa_layer1`).
+    fn specs(&self, graph: &str, kind: &str) -> &serde_json::Map<String, Value> {
+        self.index["graphs"][graph][kind].as_object().unwrap_or_else(|| {
+            panic!(
+                "{}: no {kind} of {graph} (re-export with zerobp_pac.export, or add PA layers 2.. to an older set \
+                 with `python -m zerobp_pac.golden_pa`, see models/IO.md)",
+                self.dir.join("golden.json").display()
+            )
+        })
+    }
+
     fn inputs(&self, graph: &str) -> Vec<(String, Input)> {
-        let g = &self.index["graphs"][graph]["inputs"];
-        g.as_object().expect("inputs").iter().map(|(k, spec)| (k.clone(), self.input(spec))).collect()
+        self.specs(graph, "inputs").iter().map(|(k, spec)| (k.clone(), self.input(spec))).collect()
     }
 
     /// (name, reference, real rows, row width) of every output.
     fn outputs(&self, graph: &str) -> Vec<(String, Vec<f32>, usize, usize)> {
-        let g = &self.index["graphs"][graph]["outputs"];
-        g.as_object()
-            .expect("outputs")
+        self.specs(graph, "outputs")
             .iter()
             .map(|(k, spec)| {
                 let shape: Vec<usize> = spec["shape"]
@@ -118,20 +129,29 @@ impl Golden {
             .collect()
     }
 
-    /// Real rows (and, for `sim`, real columns) of one output.
+    /// Real rows (and, for `sim`, real columns) of one output. Every
+    /// compared output must be listed: an empty block would compare nothing.
     fn real_block(&self, graph: &str, output: &str) -> (usize, Option<usize>) {
+        let pa = graph.starts_with("pa_layer");
         match (graph, output) {
-            ("backbone_scene", "feats_f") | ("fine_scene", _) => (self.real("scene", 0), None),
-            ("backbone_scene", _) | ("pa_layer1", "feats_s_out") => (self.real("scene", 2), None),
-            ("pa_layer1", "feats_o_out") => (self.real("model", 2), None),
-            ("pa_layer1", "sim") => (self.real("scene", 2), Some(self.real("model", 2))),
-            _ => (0, None),
+            ("backbone_scene", "feats_f") | ("fine_scene", "desc_f") => (self.real("scene", 0), None),
+            ("backbone_scene", "feats_c" | "desc_c") => (self.real("scene", 2), None),
+            (_, "feats_s_out") if pa => (self.real("scene", 2), None),
+            (_, "feats_o_out") if pa => (self.real("model", 2), None),
+            (_, "sim") if pa => (self.real("scene", 2), Some(self.real("model", 2))),
+            _ => panic!("no real block for {graph}.{output}"),
         }
     }
 }
 
 fn run(graphs: &PacGraphs, golden: &Golden, graph: &str) -> BTreeMap<String, Vec<f32>> {
-    let inputs = golden.inputs(graph);
+    run_on_inputs_of(graphs, golden, graph, graph)
+}
+
+/// Runs `graph` on the golden inputs of `inputs_of` (the same graph, or for
+/// the negative control another PA layer with the same I/O).
+fn run_on_inputs_of(graphs: &PacGraphs, golden: &Golden, graph: &str, inputs_of: &str) -> BTreeMap<String, Vec<f32>> {
+    let inputs = golden.inputs(inputs_of);
     let named: Vec<(&str, Input)> = inputs.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
     graphs.run(graph, named).unwrap_or_else(|e| panic!("{graph}: {e}"))
 }
@@ -141,7 +161,21 @@ fn block(v: &[f32], width: usize, rows: usize, cols: Option<usize>) -> Vec<f32> 
     (0..rows).flat_map(|r| v[r * width..r * width + cols.unwrap_or(width)].iter().copied()).collect()
 }
 
-const GRAPHS: [&str; 3] = ["backbone_scene", "pa_layer1", "fine_scene"];
+/// max |Δ| / max(1, max |ref|) over the real block (models/IO.md).
+fn relative_error(reference: &[f32], got: &[f32], width: usize, rows: usize, cols: Option<usize>) -> (f64, f64) {
+    let r = block(reference, width, rows, cols);
+    let g = block(got, width, rows, cols);
+    assert!(!r.is_empty(), "empty real block");
+    let max_ref = r.iter().fold(0f64, |m, &x| m.max(f64::from(x).abs()));
+    let max_d = r.iter().zip(&g).fold(0f64, |m, (a, b)| m.max(f64::from(a - b).abs()));
+    (max_d / max_ref.max(1.0), max_d)
+}
+
+/// The fp32 bound of models/IO.md, "Golden I/O".
+const FP32_REL: f64 = 2e-4;
+
+const PA_LAYERS: [&str; 3] = ["pa_layer1", "pa_layer2", "pa_layer3"];
+const GRAPHS: [&str; 5] = ["backbone_scene", "pa_layer1", "pa_layer2", "pa_layer3", "fine_scene"];
 
 /// int8 bounds, measured on two exports (static int8 / dyn8):
 /// - models/artifacts, 2800 iterations, 24 calibration pairs: backbone
@@ -149,7 +183,11 @@ const GRAPHS: [&str; 3] = ["backbone_scene", "pa_layer1", "fine_scene"];
 ///   0.617 / 0.598; PA features ≥ 0.998, PA sim max |Δ| 0.022 / 0.002,
 ///   fine descriptors 0.998 / 1.000;
 /// - target/learned-dev, 1600 iterations, 6 pairs: 0.939 / 0.940,
-///   0.737 / 0.665; PA ≥ 0.999, sim 0.015 / 0.001, fine 0.997 / 1.000.
+///   0.737 / 0.665; PA ≥ 0.999, sim 0.015 / 0.001, fine 0.997 / 1.000;
+/// - the shipped step-4400 models/artifacts on the golden pair: PA layers
+///   1 / 2 / 3 features ≥ 0.998 / 0.999, sim max |Δ| int8
+///   0.026 / 0.015 / 0.017, dyn8 0.005 / 0.010 / 0.004; fine descriptors
+///   0.996 / 1.000.
 ///
 /// The backbone (KPConv gathers + GroupNorm between the quantized MatMuls)
 /// is where int8 loses accuracy; the committed manifest now ships no
@@ -173,24 +211,48 @@ fn fp32_matches_the_golden_outputs() {
         let got = run(&graphs, &golden, graph);
         for (name, reference, _, width) in golden.outputs(graph) {
             let (rows, cols) = golden.real_block(graph, &name);
-            let r = block(&reference, width, rows, cols);
-            let g = block(&got[&name], width, rows, cols);
-            let max_ref = r.iter().fold(0f64, |m, &x| m.max(f64::from(x).abs()));
-            let max_d = r.iter().zip(&g).fold(0f64, |m, (a, b)| m.max(f64::from(a - b).abs()));
-            let rel = max_d / max_ref.max(1.0);
+            let (rel, max_d) = relative_error(&reference, &got[&name], width, rows, cols);
             println!("fp32 {graph}.{name}: max |Δ| = {max_d:.3e}, relative {rel:.3e} over {rows} real rows");
-            assert!(rel <= 2e-4, "{graph}.{name}: relative error {rel:e} > 2e-4");
+            assert!(rel <= FP32_REL, "{graph}.{name}: relative error {rel:e} > {FP32_REL:e}");
             worst = worst.max(rel);
         }
     }
-    println!("fp32 worst relative error {worst:.3e} (bound 2e-4)");
+    println!("fp32 worst relative error {worst:.3e} (bound {FP32_REL:e})");
 }
 
-/// int8 (static QDQ) against fp32 on the golden inputs. Bounds as
-/// models/README.md's quantization checks: mean cosine of the real rows'
-/// descriptors and PA similarity max |Δ|, bounds per graph (measured, see
-/// [`min_cosine`]; models/README.md's looser 0.95 / 0.25 are for the
-/// whole chain).
+/// The PA golden comparisons above can fail: each layer has its own
+/// weights, so running any other PA layer's graph on a layer's golden
+/// inputs must miss that layer's golden outputs by far more than the fp32
+/// bound (a swapped or stale layer file, or golden data written for the
+/// wrong layer, would not pass `fp32_matches_the_golden_outputs`).
+#[test]
+fn pa_layer_goldens_tell_the_layers_apart() {
+    let Some((graphs, dir)) = open(Precision::Fp32) else { return };
+    let golden = Golden::load(&dir);
+    for layer in PA_LAYERS {
+        for other in PA_LAYERS.into_iter().filter(|o| *o != layer) {
+            let got = run_on_inputs_of(&graphs, &golden, other, layer);
+            let mut least = f64::INFINITY;
+            for (name, reference, _, width) in golden.outputs(layer) {
+                let (rows, cols) = golden.real_block(layer, &name);
+                least = least.min(relative_error(&reference, &got[&name], width, rows, cols).0);
+            }
+            println!("{other} on {layer}'s golden inputs: least relative error {least:.3e}");
+            assert!(
+                least > 100.0 * FP32_REL,
+                "{other} reproduces {layer}'s golden outputs ({least:e}): the layers' goldens are not distinct"
+            );
+        }
+    }
+}
+
+/// int8 (static QDQ) and dyn8 against fp32 on the golden inputs of every
+/// golden graph (the three PA layers included). The same measures as
+/// models/README.md's quantization checks (`zerobp_pac.parity`): mean cosine
+/// of the real rows and PA similarity max |Δ|, here with tighter bounds per
+/// graph measured on the golden pair (see [`min_cosine`]); parity.py
+/// enforces the documented 0.95 descriptor cosine (`bounds.INT8_DESC_COS_MIN`)
+/// and 0.25 similarity bounds over held-out pairs.
 #[test]
 fn int8_stays_close_to_fp32() {
     let Some((fp32, dir)) = open(Precision::Fp32) else { return };

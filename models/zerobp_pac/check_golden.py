@@ -14,8 +14,10 @@ import sys
 import numpy as np
 import onnxruntime as ort
 
+from .bounds import INT8_DESC_COS_MIN
+
 TOL_FP32 = 2e-4   # max |ort - torch| / max(1, max|torch|)
-TOL_INT8_COS = 0.95  # mean cosine of normalised descriptor rows (desc_c, desc_f), int8 vs torch
+TOL_INT8_COS = INT8_DESC_COS_MIN  # mean cosine of normalised descriptor rows (desc_f), int8 vs torch
 
 
 def load(golden, spec):

@@ -319,29 +319,64 @@ def main(argv=None):
     print(f"wrote {len(files)} files + manifest.json to {args.out}", flush=True)
 
 
+def golden_graphs(net):
+    """The graphs whose I/O the golden set holds: the scene backbone, every PA
+    layer (the host chains them) and the scene fine graph."""
+    return ["backbone_scene"] + [f"pa_layer{i + 1}" for i in range(len(net.layers))] + ["fine_scene"]
+
+
+def golden_file(name, k):
+    """File of one golden tensor. A tensor that is another golden graph's
+    output (or an identical earlier input) is stored once, under that name:
+    fine_scene.feats_f = backbone_scene.feats_f, pa_layer{l+1}.feats_* =
+    pa_layer{l}.feats_*_out, the PA layers' valid_* = pa_layer1's."""
+    if name == "fine_scene" and k == "feats_f":
+        return "backbone_scene.feats_f.bin"
+    if name.startswith("pa_layer") and name != "pa_layer1":
+        if k in ("feats_s", "feats_o"):
+            return f"pa_layer{int(name[len('pa_layer'):]) - 1}.{k}_out.bin"
+        if k in ("valid_s", "valid_o"):
+            return f"pa_layer1.{k}.bin"
+    return f"{name}.{k}.bin"
+
+
+def golden_entry(name, feed, outs, out, written):
+    """Writes one graph's inputs (dict) and outputs ((name, array) pairs) as
+    raw little-endian files into `out` and returns its golden.json entry.
+    `written` (file -> bytes) makes sure a shared file gets one content."""
+    g = {"inputs": {}, "outputs": {}}
+    for kind, items in (("inputs", feed.items()), ("outputs", outs)):
+        for k, a in items:
+            a = np.ascontiguousarray(a)
+            store = a.astype("<i4") if a.dtype == np.int64 else a.astype("<f4")
+            fn = golden_file(name, k)
+            raw = store.tobytes()
+            if fn in written:
+                if written[fn] != raw:
+                    raise ValueError(f"golden {name}.{k}: differs from the shared file {fn}")
+            else:
+                with open(os.path.join(out, fn), "wb") as f:
+                    f.write(raw)
+                written[fn] = raw
+            g[kind][k] = {"file": fn, "dtype": str(a.dtype), "stored": "int32" if a.dtype == np.int64 else "float32",
+                          "shape": list(a.shape)}
+    return g
+
+
 def write_golden(net, chain, out, gold):
-    """Golden inputs and fp32 PyTorch outputs of backbone_scene, pa_layer1
+    """Golden inputs and fp32 PyTorch outputs of backbone_scene, pa_layer1..3
     and fine_scene as raw little-endian arrays + golden.json (names, dtypes,
     shapes, files). Index tensors are stored as int32 (cast to int64 for the
-    graph) to keep the files small."""
+    graph) to keep the files small; tensors shared between graphs are stored
+    once (`golden_file`)."""
     os.makedirs(out, exist_ok=True)
     index = {"pair": gold[0].key, "real": chain["real"], "graphs": {}}
-    for name in ["backbone_scene", "pa_layer1", "fine_scene"]:
+    written = {}
+    for name in golden_graphs(net):
         ins, outs = io_names(name)
         feed = {k: graph_inputs(chain, name)[k] for k in ins}
         res = torch_outputs(net, name, feed)
-        g = {"inputs": {}, "outputs": {}}
-        for kind, items in (("inputs", feed.items()), ("outputs", zip(outs, res))):
-            for k, a in items:
-                a = np.ascontiguousarray(a)
-                store = a.astype("<i4") if a.dtype == np.int64 else a.astype("<f4")
-                fn = f"{name}.{k}.bin"
-                if name == "fine_scene" and k == "feats_f":  # the backbone's output, stored once
-                    fn = "backbone_scene.feats_f.bin"
-                store.tofile(os.path.join(out, fn))
-                g[kind][k] = {"file": fn, "dtype": str(a.dtype), "stored": "int32" if a.dtype == np.int64 else "float32",
-                              "shape": list(a.shape)}
-        index["graphs"][name] = g
+        index["graphs"][name] = golden_entry(name, feed, zip(outs, res), out, written)
     with open(os.path.join(out, "golden.json"), "w") as f:
         json.dump(index, f, indent=1)
 

@@ -9,7 +9,9 @@ Checks (exit status 1 if any fails):
 2. golden: onnxruntime fp32 on the committed golden inputs vs the committed
    PyTorch fp32 outputs;
 3. fp32 vs PyTorch and int8 (static QDQ, dynamic) vs fp32 on every graph,
-   over held-out pairs, plus the end-to-end coarse registration (top-K +
+   over held-out pairs (the descriptor cosine bound per graph, named in the
+   failure with the measured value: `bounds.INT8_DESC_COS_MIN`, or
+   `--int8-min-cos`), plus the end-to-end coarse registration (top-K +
    WSVD through the 3 PA layers) with each precision;
 4. latency per instance (scene backbone + 3 PA layers + 3 fine steps on
    both sides; the model backbone is once per CAD model, reported apart).
@@ -26,6 +28,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from .bounds import INT8_DESC_COS_MIN
 from .export import (chain_inputs, graph_inputs, graph_names, io_names, padded_backbone_inputs, torch_outputs,
                      calibration_pairs, pad_rows_np)
 from .model import PACNet
@@ -35,7 +38,7 @@ from .train import load_config
 # Tolerances (stated in models/README.md).
 TOL_FP32_ABS = 2e-4        # |ort fp32 - torch| max over every output, relative to max(1, |torch|max)
 TOL_PAD_ABS = 1e-4         # padded vs unpadded PyTorch backbone, real rows
-TOL_INT8_DESC_COS = 0.95   # mean cosine of L2-normalised descriptors, int8 vs fp32 (real rows)
+TOL_INT8_DESC_COS = INT8_DESC_COS_MIN  # mean cosine of L2-normalised descriptors, int8 vs fp32, per graph
 TOL_INT8_SIM_ABS = 0.25    # max |sim int8 - sim fp32| over real entries
 TOL_E2E_RR = 0.15          # end-to-end coarse RR (ADD-S) of the mixed int8 chain >= fp32 - this
 TOL_E2E_INLIER = 0.7       # ... and its coarse inlier ratio >= this x fp32
@@ -111,9 +114,13 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--report", default=None, help="write the measured numbers as JSON here")
     ap.add_argument("--manifest", default=None, help="record the results in this manifest (models/manifest.json)")
+    ap.add_argument("--int8-min-cos", type=float, default=TOL_INT8_DESC_COS,
+                    help="bound on the int8/dyn8 vs fp32 mean descriptor cosine of every graph (default: the "
+                         f"documented {TOL_INT8_DESC_COS}, models/README.md; only smoke tests pass another)")
     ap.add_argument("--quant-report-only", action="store_true",
-                    help="report int8 numbers without failing on them (smoke tests: an untrained net has "
-                         "near-constant descriptors, so int8 noise reorders everything)")
+                    help="report the int8 similarity and end-to-end numbers without failing on them (smoke tests: "
+                         "an untrained net has near-constant descriptors, so int8 noise reorders everything); "
+                         "the descriptor cosine is still checked against --int8-min-cos")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     cfg, flat = load_config(args.config)
@@ -212,14 +219,23 @@ def main(argv=None):
     worst = max(fp_err.values())
     check("fp32_vs_torch_rel_err", worst, worst <= TOL_FP32_ABS)
     report["fp32_vs_torch_per_graph"] = fp_err
+    min_cos = args.int8_min_cos
+    report["int8_desc_cos_bound"] = min_cos
     for p, r in q.items():
-        c = float(np.mean(r["desc_cos"]))
-        check(f"{p}_desc_cos_mean", c, c >= TOL_INT8_DESC_COS, info=True)
-        report[f"{p}_desc_cos_per_graph"] = r.get("per_graph", {})
+        # the documented bound, per graph: mean over the pairs of the mean cosine over the real rows
+        per_graph = {k: float(np.mean(v)) for k, v in r.get("per_graph", {}).items()}
+        report[f"{p}_desc_cos_per_graph"] = per_graph
+        report[f"{p}_desc_cos_mean"] = float(np.mean(r["desc_cos"]))  # all graphs together, for the record
+        for n, c in per_graph.items():
+            out = "desc_c" if n.startswith("backbone") else "desc_f"
+            fp32_file = pick(precisions[p], n) == f"{n}.onnx"
+            ok = c >= min_cos
+            print(f"{'ok  ' if ok else 'FAIL'} {p} {n}.{out}: mean cosine vs fp32 = {c:.4f} "
+                  f"({'>=' if ok else '<'} bound {min_cos}, {len(pairs)} pairs)"
+                  f"{' [no quantized file: runs fp32]' if fp32_file else ''}", flush=True)
+            if not ok:
+                fails.append(f"{p} {n}.{out} mean cosine vs fp32 {c:.4f} < bound {min_cos}")
         check(f"{p}_sim_abs_max", r["sim_abs"], r["sim_abs"] <= TOL_INT8_SIM_ABS)
-
-    for p in q:
-        report[f"{p}_desc_cos_per_graph"] = {k: float(np.mean(v)) for k, v in q[p].get("per_graph", {}).items()}
     # the shipped mixed recipe: backbone fp32, PA layers and fine level quantized
     if full_int8:  # older exports with an int8 backbone: also the mixed recipe
         for p in [p for p in ("int8", "dyn8") if p in sess]:
@@ -277,7 +293,7 @@ def main(argv=None):
         with open(args.manifest, "w") as f:
             json.dump(man, f, indent=1)
     if fails:
-        print("parity FAILED:", ", ".join(fails))
+        print("parity FAILED:", "; ".join(fails))
         sys.exit(1)
     print("parity ok")
 
