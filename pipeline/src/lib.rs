@@ -21,10 +21,12 @@
 //! | [`frame`] | bin localisation and segmentation of one frame |
 //! | [`passes`] | the two registration passes, near-symmetric twins, verification |
 //! | [`pick`] | one frame to one pick: candidates → grasp in the base frame, or NoPick |
+//! | [`judge`] | the simulator's judge of a pick against the true parts (closed loop) |
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
 
 pub mod frame;
+pub mod judge;
 pub mod params;
 pub mod part;
 pub mod passes;

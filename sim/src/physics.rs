@@ -163,6 +163,162 @@ pub fn random_rotation(rng: &mut SplitMix64) -> UnitQuaternion<f64> {
     ))
 }
 
+/// A pile that stays alive between captures: the closed-loop cell removes
+/// a picked part and lets the rest settle again, as a real bin does.
+pub struct LivePile {
+    world: PhysicsWorld,
+    /// One body per dropped part; `None` once picked or escaped.
+    parts: Vec<Option<RigidBodyHandle>>,
+    inner_m: [f64; 3],
+    /// Height of the drop column (parts above it have escaped).
+    top_m: f64,
+    max_steps: usize,
+}
+
+impl std::fmt::Debug for LivePile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LivePile").field("parts", &self.parts.iter().flatten().count()).finish()
+    }
+}
+
+impl LivePile {
+    /// Drops `params.count` copies of a part of diameter `diameter_m` into
+    /// `bin` and lets them settle: [`LivePile::settle`]'s steps and whether
+    /// everything came to rest.
+    pub fn drop(
+        collider: &PartCollider,
+        diameter_m: f64,
+        bin: &BinSpec,
+        params: &PileParams,
+    ) -> Result<(Self, usize, bool), PhysicsError> {
+        let [ix, iy, iz] = bin.inner_m;
+        if !(ix > 0.0 && iy > 0.0 && iz > 0.0 && bin.wall_m > 0.0 && bin.floor_m > 0.0) {
+            return Err(PhysicsError::BadBin(*bin));
+        }
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::new(0.0, 0.0, -9.81);
+        world.integration_parameters.dt = params.dt_s as f32;
+        let mut rng = SplitMix64::new(params.seed ^ 0xb1_0b);
+
+        // Layers of drop cells above the rim, one part per cell.
+        let cell = 1.1 * diameter_m;
+        let nx = ((ix / cell).floor() as usize).max(1);
+        let ny = ((iy / cell).floor() as usize).max(1);
+        let layers = params.count.div_ceil(nx * ny);
+        let top = iz + cell * (layers as f64 + 1.0);
+
+        // The bin: a thick floor and walls; the walls reach above the drop
+        // column during the simulation so nothing bounces out.
+        let fixed = |world: &mut PhysicsWorld, half: [f64; 3], centre: [f64; 3]| {
+            world.insert(
+                RigidBodyBuilder::fixed().translation(Vector::new(
+                    centre[0] as f32,
+                    centre[1] as f32,
+                    centre[2] as f32,
+                )),
+                ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
+                    .friction(params.friction as f32),
+            );
+        };
+        let (w, f) = (bin.wall_m, bin.floor_m.max(0.05));
+        fixed(&mut world, [ix / 2.0 + w, iy / 2.0 + w, f / 2.0], [0.0, 0.0, -f / 2.0]);
+        let wall_h = top + cell;
+        fixed(&mut world, [w / 2.0, iy / 2.0 + w, wall_h / 2.0], [ix / 2.0 + w / 2.0, 0.0, wall_h / 2.0]);
+        fixed(&mut world, [w / 2.0, iy / 2.0 + w, wall_h / 2.0], [-ix / 2.0 - w / 2.0, 0.0, wall_h / 2.0]);
+        fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, iy / 2.0 + w / 2.0, wall_h / 2.0]);
+        fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, -iy / 2.0 - w / 2.0, wall_h / 2.0]);
+
+        // Cells of each layer in a seeded random order, so a few small parts in
+        // a big bin spread over it instead of filling the first row.
+        let cells = nx * ny;
+        let mut order: Vec<usize> = Vec::with_capacity(params.count);
+        for _ in 0..layers {
+            let mut perm: Vec<usize> = (0..cells).collect();
+            for i in (1..cells).rev() {
+                perm.swap(i, rng.below(i + 1));
+            }
+            order.extend(perm);
+        }
+        let mut handles = Vec::with_capacity(params.count);
+        for k in 0..params.count {
+            let layer = k / cells;
+            let (cx, cy) = (order[k] % nx, order[k] / nx);
+            let jitter = |rng: &mut SplitMix64| (rng.next_f64() - 0.5) * 0.2 * cell;
+            let x = -ix / 2.0 + (cx as f64 + 0.5) * (ix / nx as f64) + jitter(&mut rng);
+            let y = -iy / 2.0 + (cy as f64 + 0.5) * (iy / ny as f64) + jitter(&mut rng);
+            let z = iz + cell * (layer as f64 + 0.8);
+            let rot = random_rotation(&mut rng);
+            let start = Rigid3::from_parts(Vector3::new(x, y, z).into(), rot);
+            let spin = Vector::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32) * 2.0;
+            let (h, _) = world.insert(
+                RigidBodyBuilder::dynamic().pose(to_pose(&start)).ccd_enabled(true).angvel(spin),
+                ColliderBuilder::new(collider.shape.clone())
+                    .density(7800.0)
+                    .friction(params.friction as f32)
+                    .restitution(params.restitution as f32),
+            );
+            handles.push(h);
+        }
+
+        let mut pile = Self {
+            world,
+            parts: handles.into_iter().map(Some).collect(),
+            inner_m: bin.inner_m,
+            top_m: top,
+            max_steps: params.max_steps,
+        };
+        let (steps, settled) = pile.run_until_rest(30);
+        Ok((pile, steps, settled))
+    }
+
+    fn run_until_rest(&mut self, min_steps: usize) -> (usize, bool) {
+        let mut steps = 0;
+        while steps < self.max_steps {
+            self.world.step();
+            steps += 1;
+            if steps > min_steps && self.parts.iter().flatten().all(|h| self.world.bodies[*h].is_sleeping()) {
+                return (steps, true);
+            }
+        }
+        (steps, false)
+    }
+
+    /// The parts still in the bin: (part index, `bin_from_model`). Parts
+    /// that left the bin are dropped from the pile here.
+    pub fn parts(&mut self) -> Vec<(usize, Rigid3)> {
+        let [ix, iy, _] = self.inner_m;
+        let mut out = Vec::new();
+        for (k, slot) in self.parts.iter_mut().enumerate() {
+            let Some(h) = *slot else { continue };
+            let pose = from_pose(self.world.bodies[h].position());
+            let t = pose.translation.vector;
+            if t.x.abs() < ix / 2.0 && t.y.abs() < iy / 2.0 && t.z > -0.01 && t.z < self.top_m {
+                out.push((k, pose));
+            } else {
+                self.world.remove_body(h);
+                *slot = None;
+            }
+        }
+        out
+    }
+
+    /// Takes part `k` out of the bin (a good pick); `false` if it is not
+    /// there.
+    pub fn remove(&mut self, k: usize) -> bool {
+        match self.parts.get_mut(k).and_then(Option::take) {
+            Some(h) => self.world.remove_body(h).is_some(),
+            None => false,
+        }
+    }
+
+    /// Lets the pile settle after a removal: the steps it took, and whether
+    /// everything came to rest within the step budget.
+    pub fn settle(&mut self) -> (usize, bool) {
+        self.world.wake_up_all(true);
+        self.run_until_rest(10)
+    }
+}
+
 /// Drops `params.count` copies of a part of diameter `diameter_m` into
 /// `bin` and lets them settle.
 pub fn drop_pile(
@@ -171,92 +327,10 @@ pub fn drop_pile(
     bin: &BinSpec,
     params: &PileParams,
 ) -> Result<Pile, PhysicsError> {
-    let [ix, iy, iz] = bin.inner_m;
-    if !(ix > 0.0 && iy > 0.0 && iz > 0.0 && bin.wall_m > 0.0 && bin.floor_m > 0.0) {
-        return Err(PhysicsError::BadBin(*bin));
-    }
-    let mut world = PhysicsWorld::new();
-    world.gravity = Vector::new(0.0, 0.0, -9.81);
-    world.integration_parameters.dt = params.dt_s as f32;
-    let mut rng = SplitMix64::new(params.seed ^ 0xb1_0b);
-
-    // Layers of drop cells above the rim, one part per cell.
-    let cell = 1.1 * diameter_m;
-    let nx = ((ix / cell).floor() as usize).max(1);
-    let ny = ((iy / cell).floor() as usize).max(1);
-    let layers = params.count.div_ceil(nx * ny);
-    let top = iz + cell * (layers as f64 + 1.0);
-
-    // The bin: a thick floor and walls; the walls reach above the drop
-    // column during the simulation so nothing bounces out.
-    let fixed = |world: &mut PhysicsWorld, half: [f64; 3], centre: [f64; 3]| {
-        world.insert(
-            RigidBodyBuilder::fixed().translation(Vector::new(centre[0] as f32, centre[1] as f32, centre[2] as f32)),
-            ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32).friction(params.friction as f32),
-        );
-    };
-    let (w, f) = (bin.wall_m, bin.floor_m.max(0.05));
-    fixed(&mut world, [ix / 2.0 + w, iy / 2.0 + w, f / 2.0], [0.0, 0.0, -f / 2.0]);
-    let wall_h = top + cell;
-    fixed(&mut world, [w / 2.0, iy / 2.0 + w, wall_h / 2.0], [ix / 2.0 + w / 2.0, 0.0, wall_h / 2.0]);
-    fixed(&mut world, [w / 2.0, iy / 2.0 + w, wall_h / 2.0], [-ix / 2.0 - w / 2.0, 0.0, wall_h / 2.0]);
-    fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, iy / 2.0 + w / 2.0, wall_h / 2.0]);
-    fixed(&mut world, [ix / 2.0 + w, w / 2.0, wall_h / 2.0], [0.0, -iy / 2.0 - w / 2.0, wall_h / 2.0]);
-
-    // Cells of each layer in a seeded random order, so a few small parts in
-    // a big bin spread over it instead of filling the first row.
-    let cells = nx * ny;
-    let mut order: Vec<usize> = Vec::with_capacity(params.count);
-    for _ in 0..layers {
-        let mut perm: Vec<usize> = (0..cells).collect();
-        for i in (1..cells).rev() {
-            perm.swap(i, rng.below(i + 1));
-        }
-        order.extend(perm);
-    }
-    let mut handles = Vec::with_capacity(params.count);
-    for k in 0..params.count {
-        let layer = k / cells;
-        let (cx, cy) = (order[k] % nx, order[k] / nx);
-        let jitter = |rng: &mut SplitMix64| (rng.next_f64() - 0.5) * 0.2 * cell;
-        let x = -ix / 2.0 + (cx as f64 + 0.5) * (ix / nx as f64) + jitter(&mut rng);
-        let y = -iy / 2.0 + (cy as f64 + 0.5) * (iy / ny as f64) + jitter(&mut rng);
-        let z = iz + cell * (layer as f64 + 0.8);
-        let rot = random_rotation(&mut rng);
-        let start = Rigid3::from_parts(Vector3::new(x, y, z).into(), rot);
-        let spin = Vector::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32) * 2.0;
-        let (h, _) = world.insert(
-            RigidBodyBuilder::dynamic().pose(to_pose(&start)).ccd_enabled(true).angvel(spin),
-            ColliderBuilder::new(collider.shape.clone())
-                .density(7800.0)
-                .friction(params.friction as f32)
-                .restitution(params.restitution as f32),
-        );
-        handles.push(h);
-    }
-
-    let mut steps = 0;
-    let mut settled = false;
-    while steps < params.max_steps {
-        world.step();
-        steps += 1;
-        if steps > 30 && handles.iter().all(|h| world.bodies[*h].is_sleeping()) {
-            settled = true;
-            break;
-        }
-    }
-
-    let mut bin_from_model = Vec::with_capacity(handles.len());
-    let mut escaped = 0;
-    for h in handles {
-        let pose = from_pose(world.bodies[h].position());
-        let t = pose.translation.vector;
-        if t.x.abs() < ix / 2.0 && t.y.abs() < iy / 2.0 && t.z > -0.01 && t.z < top {
-            bin_from_model.push(pose);
-        } else {
-            escaped += 1;
-        }
-    }
+    let (mut live, steps, settled) = LivePile::drop(collider, diameter_m, bin, params)?;
+    let dropped = live.parts.len();
+    let bin_from_model: Vec<Rigid3> = live.parts().into_iter().map(|(_, p)| p).collect();
+    let escaped = dropped - bin_from_model.len();
     Ok(Pile { bin_from_model, steps, settled, escaped })
 }
 

@@ -9,7 +9,7 @@ use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::rng::SplitMix64;
 
 use crate::noise::{SensorDepth, SensorNoise, apply_sensor, intensity_image};
-use crate::physics::{BinSpec, PartCollider, PhysicsError, PileParams, drop_pile};
+use crate::physics::{BinSpec, LivePile, PartCollider, PhysicsError, PileParams, drop_pile};
 use crate::procedural::ProceduralPart;
 use crate::render::{Camera, RenderMesh, camera_above, render};
 
@@ -152,14 +152,27 @@ pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<Scene
     );
     let shift = Vector3::new(jitter(), jitter(), jitter()) * cfg.camera_jitter_m;
     let camera_from_bin = Rigid3::from_parts(shift.into(), tilt) * nominal;
-    let camera = Camera { intrinsics: cfg.intrinsics, camera_from_bin };
+    Ok(render_scene(part, cfg, &bin, camera_from_bin, &pile.bin_from_model, seed, (pile.steps, pile.settled)))
+}
 
-    let frame = render(&part.render, &pile.bin_from_model, &bin, &camera, cfg.threads);
+/// Renders the parts at `bin_from_model` in `bin` from `camera_from_bin`,
+/// applies the sensor model (noise seeded by `seed`) and derives the ground
+/// truth; `physics`: the pile's steps and whether it came to rest.
+fn render_scene(
+    part: &SimPart,
+    cfg: &SceneConfig,
+    bin: &BinSpec,
+    camera_from_bin: Rigid3,
+    bin_from_model: &[Rigid3],
+    seed: u64,
+    physics: (usize, bool),
+) -> SceneOutput {
+    let camera = Camera { intrinsics: cfg.intrinsics, camera_from_bin };
+    let frame = render(&part.render, bin_from_model, bin, &camera, cfg.threads);
     let depth = apply_sensor(&frame, &cfg.noise, seed ^ 0xde97);
     let gray = cfg.intensity.then(|| intensity_image(&frame, seed));
     let w = frame.width;
-    let instances = pile
-        .bin_from_model
+    let instances = bin_from_model
         .iter()
         .enumerate()
         .map(|(i, b_from_m)| {
@@ -179,16 +192,96 @@ pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<Scene
             }
         })
         .collect();
-    Ok(SceneOutput {
+    SceneOutput {
         intrinsics: cfg.intrinsics,
         camera_from_bin,
-        bin,
+        bin: *bin,
         depth,
         gray,
         instances,
-        physics_steps: pile.steps,
-        settled: pile.settled,
-    })
+        physics_steps: physics.0,
+        settled: physics.1,
+    }
+}
+
+/// A bin that lives on between captures, for the closed-loop cell: one
+/// pile under one fixed camera. Each capture renders the pile as it lies
+/// now (new sensor noise each time); a good pick takes its part out and the
+/// rest settle again before the next capture.
+#[derive(Debug)]
+pub struct LiveBin {
+    part: SimPart,
+    cfg: SceneConfig,
+    bin: BinSpec,
+    camera_from_bin: Rigid3,
+    pile: LivePile,
+    /// Physics of the last drop or settle: steps, at rest.
+    physics: (usize, bool),
+}
+
+impl LiveBin {
+    /// Drops a pile of `part` as [`synth_scene`] would for `seed` (count,
+    /// bin, camera jitter), and keeps it ([`LiveBin::into_part`] gives the
+    /// part back for the next bin).
+    pub fn new(part: SimPart, cfg: &SceneConfig, seed: u64) -> Result<Self, SimError> {
+        if cfg.count_min == 0 || cfg.count_min > cfg.count_max {
+            return Err(SimError::BadCount { min: cfg.count_min, max: cfg.count_max });
+        }
+        let mut rng = SplitMix64::new(seed ^ 0x5ce7e);
+        let count = cfg.count_min + rng.below(cfg.count_max - cfg.count_min + 1);
+        let bin = cfg.bin.unwrap_or_else(|| BinSpec::for_parts(part.diameter_m, cfg.count_max));
+        let (pile, steps, settled) =
+            LivePile::drop(&part.collider, part.diameter_m, &bin, &PileParams { count, seed, ..cfg.pile })?;
+        let nominal = camera_above(&bin, cfg.intrinsics);
+        let mut jitter = || 2.0 * rng.next_f64() - 1.0;
+        let tilt = UnitQuaternion::from_euler_angles(
+            jitter() * cfg.camera_jitter_deg.to_radians(),
+            jitter() * cfg.camera_jitter_deg.to_radians(),
+            jitter() * cfg.camera_jitter_deg.to_radians(),
+        );
+        let shift = Vector3::new(jitter(), jitter(), jitter()) * cfg.camera_jitter_m;
+        let camera_from_bin = Rigid3::from_parts(shift.into(), tilt) * nominal;
+        Ok(Self { part, cfg: *cfg, bin, camera_from_bin, pile, physics: (steps, settled) })
+    }
+
+    /// Renders the bin as it is now, with sensor noise seeded by `seed`;
+    /// the instances' order is that of the returned part indices.
+    pub fn capture(&mut self, seed: u64) -> (SceneOutput, Vec<usize>) {
+        let parts = self.pile.parts();
+        let ids: Vec<usize> = parts.iter().map(|(k, _)| *k).collect();
+        let poses: Vec<Rigid3> = parts.iter().map(|(_, p)| *p).collect();
+        let out = render_scene(&self.part, &self.cfg, &self.bin, self.camera_from_bin, &poses, seed, self.physics);
+        (out, ids)
+    }
+
+    /// Parts still in the bin.
+    pub fn parts_left(&mut self) -> usize {
+        self.pile.parts().len()
+    }
+
+    /// A good pick: part `k` leaves the bin and the rest settle.
+    pub fn pick(&mut self, k: usize) -> bool {
+        let removed = self.pile.remove(k);
+        if removed {
+            self.physics = self.pile.settle();
+        }
+        removed
+    }
+
+    /// The bin's frame as the camera sees it.
+    pub fn camera_from_bin(&self) -> Rigid3 {
+        self.camera_from_bin
+    }
+
+    /// The bin box.
+    pub fn bin(&self) -> BinSpec {
+        self.bin
+    }
+
+    /// The part, for the next bin.
+    pub fn into_part(self) -> SimPart {
+        self.part
+    }
 }
 
 #[cfg(test)]
@@ -235,6 +328,35 @@ mod tests {
             }
         }
         assert!(checked > 50, "only {checked} pixels landed on their model");
+    }
+
+    #[test]
+    fn a_live_bin_loses_the_picked_part_and_the_rest_settle() {
+        let part = SimPart::from_procedural(&generate_family(Family::Bushing, 4)).expect("part");
+        let cfg = small();
+        let first = synth_scene(&part, &cfg, 11).expect("scene");
+        let mut live = LiveBin::new(part, &cfg, 11).expect("live bin");
+        let (out, ids) = live.capture(11);
+        // The same pile, camera and noise as the one-shot scene of the seed.
+        assert_eq!(out.depth, first.depth);
+        assert_eq!(out.camera_from_bin, first.camera_from_bin);
+        let n = ids.len();
+        assert!(n >= 6 && live.parts_left() == n);
+        // Pick the highest part: it is gone, nothing else is.
+        let top = (0..n)
+            .max_by(|&a, &b| {
+                let z = |i: usize| (out.camera_from_bin.inverse() * out.instances[i].camera_from_model).translation.z;
+                z(a).total_cmp(&z(b))
+            })
+            .expect("parts");
+        assert!(live.pick(ids[top]));
+        assert!(!live.pick(ids[top]), "a part is picked once");
+        let (after, ids2) = live.capture(12);
+        assert_eq!(ids2.len(), n - 1);
+        assert!(!ids2.contains(&ids[top]));
+        assert_ne!(after.depth, out.depth);
+        // The rest came to rest inside the bin.
+        assert!(after.settled, "{}", after.physics_steps);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 
 mod calibrate;
 mod can;
+mod closed_loop;
 mod daemon;
 mod estimate;
 mod eval;

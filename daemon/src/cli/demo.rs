@@ -42,6 +42,26 @@ pub struct DemoArgs {
     /// Output folder: the model store and one overlay PNG per cycle.
     #[arg(long, default_value = "zerobp-demo")]
     out: PathBuf,
+    /// A closed-loop cell instead of the PLC loop: the simulator judges each
+    /// pick against the true parts, a good pick removes its part and the
+    /// rest settle before the next capture (see `--bins`, `--max-triggers`,
+    /// `--nopick-limit`, `--summary-json`).
+    #[arg(long)]
+    closed_loop: bool,
+    /// Closed loop: fresh bins in a row (seeds --seed, --seed + 1, …).
+    #[arg(long, default_value_t = 1, requires = "closed_loop")]
+    bins: u32,
+    /// Closed loop: at most this many triggers per bin.
+    #[arg(long, default_value_t = 40, requires = "closed_loop")]
+    max_triggers: u32,
+    /// Closed loop: a bin ends after this many triggers in a row without a
+    /// good pick.
+    #[arg(long, default_value_t = 3, requires = "closed_loop")]
+    nopick_limit: u32,
+    /// Closed loop: write the summary (triggers, good and wrong picks,
+    /// NoPicks by reason, parts, vision and capture times) as JSON.
+    #[arg(long, requires = "closed_loop")]
+    summary_json: Option<PathBuf>,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -73,6 +93,30 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         if prepared.rebuilt.is_some() { "prepared" } else { "cached" },
         prepared.model.body.diameter_m * 1e3
     );
+    if a.closed_loop {
+        let params = zerobp_pipeline::PipelineParams {
+            budget: zerobp_pipeline::params::Budget {
+                threads: crate::paths::default_threads(),
+                ..zerobp_pipeline::params::Budget::for_instances(8)
+            },
+            ..zerobp_pipeline::PipelineParams::default()
+        };
+        let settings = zerobp_pipeline::PickSettings::default();
+        let loaded = crate::serve::worker::load_part(&store, &name, "suction", &params, None)?;
+        let cell = crate::cli::closed_loop::CellArgs {
+            count: [lo, hi],
+            seed: a.seed,
+            scale: a.scale,
+            bins: a.bins,
+            max_triggers: a.max_triggers,
+            nopick_limit: a.nopick_limit,
+            detect_bin: a.detect_bin,
+            summary_json: a.summary_json.clone(),
+        };
+        let summary =
+            crate::cli::closed_loop::run_cell(&name, &prepared.model.body, &loaded, &params, &settings, &cell)?;
+        return crate::cli::closed_loop::report(&summary, cell.summary_json.as_deref());
+    }
     let camera = SimCamera::new(&name, &mesh, [lo, hi], a.seed, a.scale)?;
     eprintln!("camera: {}", crate::serve::camera::Camera::describe(&camera));
     let mut est = PacEstimator::new(store, BTreeMap::from([(1, name.clone())]), BaseFrame::Bin);

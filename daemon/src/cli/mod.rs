@@ -7,6 +7,7 @@ pub mod bench;
 pub mod bench_learned;
 pub mod cad;
 pub mod calibrate;
+pub mod closed_loop;
 pub mod demo;
 pub mod estimate;
 pub mod eval;

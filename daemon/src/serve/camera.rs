@@ -76,6 +76,27 @@ impl Camera for ReplayCamera {
     }
 }
 
+/// A rendered synthetic bin as a capture: the sensor's depth and the bin the
+/// simulator knows.
+pub fn sim_capture(out: &zerobp_sim::scene::SceneOutput, name: String) -> Result<Capture> {
+    let mm: Vec<f32> = out.depth.depth.iter().map(|&d| (d as f64 * out.depth.depth_scale_mm) as f32).collect();
+    let depth = DepthFrame::from_mm(out.intrinsics, &mm).context("sim camera: rendered depth")?;
+    let bin = BinBox { camera_from_bin: out.camera_from_bin, inner_m: out.bin.inner_m };
+    Ok(Capture { depth, name, bin: Some(bin) })
+}
+
+/// The sim camera's scene settings for a part (`scale` shrinks the image
+/// and focal length for quicker demos).
+pub fn sim_config(count: [usize; 2], scale: f64) -> Result<SceneConfig> {
+    let base = SceneConfig::default();
+    let k = base.intrinsics;
+    let w = (k.width as f64 * scale).round() as u32;
+    let h = (k.height as f64 * scale).round() as u32;
+    let intrinsics = Intrinsics::try_new(w, h, k.fx * scale, k.fy * scale, k.cx * scale, k.cy * scale)
+        .context("sim camera: scaled intrinsics")?;
+    Ok(SceneConfig { intrinsics, count_min: count[0], count_max: count[1], threads: 1, ..base })
+}
+
 /// A live synthetic bin: every capture drops a fresh pile.
 #[derive(Debug)]
 pub struct SimCamera {
@@ -90,13 +111,7 @@ impl SimCamera {
     /// `scale` shrinks the image (and focal length) for quicker demos.
     pub fn new(name: &str, mesh: &TriMesh, count: [usize; 2], seed: u64, scale: f64) -> Result<Self> {
         let part = SimPart::from_cad(mesh, 32).with_context(|| format!("sim camera: collision shape of {name}"))?;
-        let base = SceneConfig::default();
-        let k = base.intrinsics;
-        let w = (k.width as f64 * scale).round() as u32;
-        let h = (k.height as f64 * scale).round() as u32;
-        let intrinsics = Intrinsics::try_new(w, h, k.fx * scale, k.fy * scale, k.cx * scale, k.cy * scale)
-            .context("sim camera: scaled intrinsics")?;
-        let cfg = SceneConfig { intrinsics, count_min: count[0], count_max: count[1], threads: 1, ..base };
+        let cfg = sim_config(count, scale)?;
         Ok(Self { part, cfg, seed, n: 0, name: name.to_string() })
     }
 }
@@ -106,11 +121,7 @@ impl Camera for SimCamera {
         let seed = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.n;
         self.n += 1;
         let out = synth_scene(&self.part, &self.cfg, seed).with_context(|| format!("sim camera: pile {}", self.n))?;
-        let k = out.intrinsics;
-        let mm: Vec<f32> = out.depth.depth.iter().map(|&d| (d as f64 * out.depth.depth_scale_mm) as f32).collect();
-        let depth = DepthFrame::from_mm(k, &mm).context("sim camera: rendered depth")?;
-        let bin = BinBox { camera_from_bin: out.camera_from_bin, inner_m: out.bin.inner_m };
-        Ok(Capture { depth, name: format!("sim{:06}", self.n), bin: Some(bin) })
+        sim_capture(&out, format!("sim{:06}", self.n))
     }
 
     fn describe(&self) -> String {

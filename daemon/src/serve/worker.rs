@@ -171,6 +171,21 @@ struct Loader {
     graphs: Option<Arc<zerobp_learned::PacGraphs>>,
 }
 
+/// Loads model `name` of `store` as the daemon serves it: its grasps for
+/// `gripper`, the registration backend (learned when `graphs` is given and
+/// the part fits), every tunable from `params`.
+pub fn load_part(
+    store: &ModelStore,
+    name: &str,
+    gripper: &str,
+    params: &PipelineParams,
+    graphs: Option<&Arc<zerobp_learned::PacGraphs>>,
+) -> Result<PickablePart> {
+    let loader =
+        Loader { store: store.clone(), params: params.clone(), gripper: gripper.to_string(), graphs: graphs.cloned() };
+    loader.load(name, 0)
+}
+
 impl Loader {
     fn load(&self, name: &str, part_id: u16) -> Result<PickablePart> {
         let prepared = self.store.load(name, None).with_context(|| format!("model '{name}' of part {part_id}"))?;

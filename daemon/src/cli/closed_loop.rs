@@ -1,0 +1,237 @@
+//! `zerobp demo --closed-loop`: a simulated cell with memory. Each trigger
+//! captures the bin as it lies now, runs the pipeline exactly as the daemon
+//! does, and lets the simulator judge the chosen grasp against the true
+//! parts ([`zerobp_pipeline::judge`]): a good pick takes the part out of the
+//! bin and the physics lets the rest settle before the next capture; a
+//! wrong pick is counted and, like a real robot that misses, changes
+//! nothing. A bin ends when it is empty, after `--nopick-limit` triggers in
+//! a row without a good pick, or after `--max-triggers`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+use zerobp_cad::store::ModelBody;
+use zerobp_core::frame::bin::BinPrior;
+use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::metrics::ObjectModel;
+use zerobp_pipeline::judge::{Judge, judge_pick};
+use zerobp_pipeline::{CycleFrame, PickSettings, PipelineParams, pick_in_frame};
+use zerobp_sim::scene::{LiveBin, SimPart};
+
+use crate::serve::camera::{sim_capture, sim_config};
+
+/// What the cell is asked to do.
+#[derive(Debug, Clone)]
+pub struct CellArgs {
+    pub count: [usize; 2],
+    pub seed: u64,
+    pub scale: f64,
+    pub bins: u32,
+    pub max_triggers: u32,
+    pub nopick_limit: u32,
+    pub detect_bin: bool,
+    pub summary_json: Option<PathBuf>,
+}
+
+/// One bin's run.
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct BinRun {
+    pub seed: u64,
+    pub parts_start: usize,
+    pub parts_left: usize,
+    pub triggers: u32,
+    pub good_picks: u32,
+    pub wrong_picks: u32,
+    /// NoPick answers by reason.
+    pub nopicks: BTreeMap<String, u32>,
+    /// Wrong picks by what the judge found.
+    pub wrong: BTreeMap<String, u32>,
+}
+
+/// The summary `--summary-json` writes.
+#[derive(Debug, Default, Serialize)]
+pub struct Summary {
+    pub part: String,
+    pub image: [u32; 2],
+    pub bin_detected: bool,
+    pub triggers: u32,
+    pub good_picks: u32,
+    pub wrong_picks: u32,
+    pub nopicks: BTreeMap<String, u32>,
+    pub parts_start: usize,
+    pub parts_left: usize,
+    /// Picks until fewer than 2 parts remained: good ones over triggers.
+    pub good_pick_rate_until_2_left: f64,
+    /// Share of each bin's parts picked, averaged over the bins.
+    pub cleared_mean: f64,
+    /// Pipeline time per trigger (capture excluded), and the sim's render.
+    pub vision_ms_p50: f64,
+    pub vision_ms_p99: f64,
+    pub capture_ms_p50: f64,
+    pub bins: Vec<BinRun>,
+}
+
+fn percentile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Runs the cell for `name` (a prepared model of the store, `body`) with
+/// the pipeline's `part` as the daemon would load it.
+pub fn run_cell(
+    name: &str,
+    body: &ModelBody,
+    part: &zerobp_pipeline::PickablePart,
+    params: &PipelineParams,
+    settings: &PickSettings,
+    a: &CellArgs,
+) -> Result<Summary> {
+    let mesh = body.mesh().with_context(|| format!("mesh of {name}"))?;
+    let cfg = sim_config(a.count, a.scale)?;
+    let model = ObjectModel::try_new(0, mesh.vertices().to_vec(), body.diameter_m, !body.symmetries.is_asymmetric())
+        .with_context(|| format!("evaluation model of {name}"))?;
+    let surface: Vec<_> = body.samples.points.iter().step_by(4).copied().collect();
+    let judge = Judge { model: &model, surface: &surface, threshold: 0.1, contact_m: 0.003, params: &settings.params };
+    let approach = *part.pick[&0].approach();
+    let mut sim_part = SimPart::from_cad(&mesh, 32).with_context(|| format!("collision shape of {name}"))?;
+    let mut summary = Summary {
+        part: name.to_string(),
+        image: [cfg.intrinsics.width, cfg.intrinsics.height],
+        bin_detected: a.detect_bin,
+        ..Summary::default()
+    };
+    let (mut vision_ms, mut capture_ms) = (Vec::new(), Vec::new());
+    let (mut triggers_until_2, mut good_until_2) = (0u32, 0u32);
+    let mut cleared = Vec::new();
+    for b in 0..a.bins {
+        let seed = a.seed.wrapping_add(b as u64);
+        let mut live = LiveBin::new(sim_part, &cfg, seed).with_context(|| format!("bin {} of {name}", b + 1))?;
+        let mut run = BinRun { seed, parts_start: live.parts_left(), ..BinRun::default() };
+        let mut streak = 0;
+        while run.triggers < a.max_triggers && streak < a.nopick_limit {
+            let left = live.parts_left();
+            if left == 0 {
+                break;
+            }
+            run.triggers += 1;
+            let t = Instant::now();
+            let (scene, ids) = live.capture(seed.wrapping_mul(1000).wrapping_add(run.triggers as u64));
+            let capture = sim_capture(&scene, format!("bin{}-{}", b + 1, run.triggers))?;
+            capture_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let bin = capture.bin.context("the sim knows its bin")?;
+            let prior = if a.detect_bin { BinPrior::Detect } else { BinPrior::Calibrated(bin) };
+            let base_from_camera = bin.camera_from_bin.inverse();
+            let frame = CycleFrame { depth: &capture.depth, prior: &prior, base_from_camera: &base_from_camera };
+            let t = Instant::now();
+            let result = pick_in_frame(&frame, part, params, settings, &|| false, &mut |_| {});
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            vision_ms.push(ms);
+            let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
+            let status = match &result.outcome {
+                Err(np) => {
+                    *run.nopicks.entry(format!("{:?}", np.reason)).or_default() += 1;
+                    streak += 1;
+                    format!("NoPick({:?})", np.reason)
+                }
+                Ok(c) => {
+                    let cand = &result.candidates[c.candidate];
+                    let opening = part.pick[&0].grasps().get(c.grasp).and_then(|g| g.opening_m);
+                    let v = judge_pick(
+                        &judge,
+                        &cand.camera_from_model,
+                        &c.camera_from_gripper,
+                        opening,
+                        &part.gripper,
+                        &approach,
+                        &truths,
+                        &bin,
+                        &base_from_camera,
+                    );
+                    match (v.is_good(), v.target) {
+                        (true, Some((k, _))) => {
+                            live.pick(ids[k]);
+                            run.good_picks += 1;
+                            streak = 0;
+                            "good pick".to_string()
+                        }
+                        _ => {
+                            let why = match (v.target, v.in_contact, v.rejected) {
+                                (None, _, _) => "wrong pose".to_string(),
+                                (_, false, _) => "not touching the part".to_string(),
+                                (_, _, Some(r)) => format!("{r:?} in the true scene"),
+                                _ => "judged bad".to_string(),
+                            };
+                            *run.wrong.entry(why.clone()).or_default() += 1;
+                            run.wrong_picks += 1;
+                            streak += 1;
+                            format!("WRONG pick ({why})")
+                        }
+                    }
+                }
+            };
+            if left >= 2 {
+                triggers_until_2 += 1;
+                good_until_2 += u32::from(status == "good pick");
+            }
+            eprintln!(
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; vision {ms:.0} ms, capture {:.0} ms",
+                b + 1,
+                a.bins,
+                run.triggers,
+                left,
+                capture_ms.last().copied().unwrap_or(0.0)
+            );
+        }
+        run.parts_left = live.parts_left();
+        cleared.push(1.0 - run.parts_left as f64 / run.parts_start.max(1) as f64);
+        summary.triggers += run.triggers;
+        summary.good_picks += run.good_picks;
+        summary.wrong_picks += run.wrong_picks;
+        for (k, v) in &run.nopicks {
+            *summary.nopicks.entry(k.clone()).or_default() += v;
+        }
+        summary.parts_start += run.parts_start;
+        summary.parts_left += run.parts_left;
+        summary.bins.push(run);
+        sim_part = live.into_part();
+    }
+    summary.good_pick_rate_until_2_left = good_until_2 as f64 / triggers_until_2.max(1) as f64;
+    summary.cleared_mean = cleared.iter().sum::<f64>() / cleared.len().max(1) as f64;
+    summary.vision_ms_p50 = percentile(&vision_ms, 0.5);
+    summary.vision_ms_p99 = percentile(&vision_ms, 0.99);
+    summary.capture_ms_p50 = percentile(&capture_ms, 0.5);
+    Ok(summary)
+}
+
+/// Prints the summary and writes it as JSON when asked.
+pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
+    println!(
+        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?}; parts {} → {} ({:.0} % cleared on average); \
+         good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
+        s.part,
+        s.triggers,
+        s.good_picks,
+        s.wrong_picks,
+        s.nopicks,
+        s.parts_start,
+        s.parts_left,
+        100.0 * s.cleared_mean,
+        100.0 * s.good_pick_rate_until_2_left,
+        s.vision_ms_p50,
+        s.vision_ms_p99,
+        s.capture_ms_p50
+    );
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(s).context("summary as JSON")?;
+        zerobp_cad::store::write_atomic(path, text.as_bytes())
+            .with_context(|| format!("cannot write the summary {}", path.display()))?;
+    }
+    Ok(())
+}
