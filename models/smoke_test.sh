@@ -20,7 +20,7 @@ trap 'rm -rf "$WORK"' EXIT
 export PYTHONPATH="$ROOT/models"
 t0=$SECONDS
 
-echo "== pyramid golden (Python twin of core::pyramid)"
+echo "== pyramid golden (Python twin of core::registration::pyramid)"
 "$PY" -m zerobp_pac.golden_pyramid --out "$WORK/pyramid_golden.txt" >/dev/null
 cmp "$WORK/pyramid_golden.txt" models/golden/pyramid_golden.txt
 echo "ok: Python pyramid reproduces models/golden/pyramid_golden.txt"

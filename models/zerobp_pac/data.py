@@ -131,7 +131,7 @@ def knn_brute(points: np.ndarray, k: int) -> np.ndarray:
 
 
 def normals_pca(points: np.ndarray, k: int = 10, viewpoint=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Like core::cloud::normals_pca: least-variance direction of the k nearest
+    """Like core::geometry::cloud::normals_pca: least-variance direction of the k nearest
     points, flipped to face the viewpoint."""
     idx = knn_brute(points, k)
     nb = points[idx]  # [n,k,3]

@@ -1,6 +1,6 @@
 """Writes models/golden/pyramid_golden.txt: an input cloud and the pyramid
 Python computes for it; core/tests/pyramid_golden.rs checks that
-zerobp-core::pyramid builds exactly the same (stage points bit for bit,
+zerobp-core::registration::pyramid builds exactly the same (stage points bit for bit,
 every index list entry for entry).
 
 Text, one record per line (no JSON: core has no JSON dev-dependency and
