@@ -1,6 +1,7 @@
 //! The simulator's judge of a pick: what a real robot would find when it
 //! goes where the pipeline said. Used by the closed-loop cell and by
-//! `zerobp pick-eval`, so both count a good pick the same way.
+//! `zerobp pick-eval`, so both judge a pick the same way (pick-eval counts
+//! the contact apart, the cell requires it).
 //!
 //! A pick is good when the chosen candidate is a correctly posed part
 //! (ADD(-S) below `threshold` × diameter against the nearest true part),
@@ -48,10 +49,20 @@ impl Verdict {
     }
 }
 
-/// Judges a pick: the candidate's `camera_from_model`, the gripper pose
-/// the pipeline chose (`camera_from_gripper`, jaw `opening_m`), against the
-/// true parts `truths` (camera_from_model each) in `bin`.
-#[allow(clippy::too_many_arguments)]
+/// The true scene a pick is judged in.
+#[derive(Debug, Clone, Copy)]
+pub struct TrueScene<'a> {
+    /// The true parts of the judged part type (camera_from_model each).
+    pub truths: &'a [Rigid3],
+    /// Surface points of the parts of other types (camera frame): obstacles.
+    pub other_parts: &'a [Point3<f64>],
+    pub bin: &'a BinBox,
+    pub base_from_camera: &'a Rigid3,
+}
+
+/// Judges a pick: the candidate's `camera_from_model` and the gripper pose
+/// the pipeline chose (`camera_from_gripper`, jaw `opening_m`) in the true
+/// scene.
 pub fn judge_pick(
     judge: &Judge<'_>,
     camera_from_model: &Rigid3,
@@ -59,10 +70,9 @@ pub fn judge_pick(
     opening_m: Option<f64>,
     gripper: &Gripper,
     approach: &ApproachLimits,
-    truths: &[Rigid3],
-    bin: &BinBox,
-    base_from_camera: &Rigid3,
+    truth: &TrueScene<'_>,
 ) -> Verdict {
+    let (truths, bin, base_from_camera) = (truth.truths, truth.bin, truth.base_from_camera);
     let limit = judge.threshold * judge.model.diameter_m();
     let target = truths
         .iter()
@@ -77,6 +87,7 @@ pub fn judge_pick(
         .enumerate()
         .filter(|(j, _)| *j != k)
         .flat_map(|(_, t)| judge.surface.iter().map(move |p| t * p))
+        .chain(truth.other_parts.iter().copied())
         .collect();
     let scene = PickScene { points_in_camera: &obstacles, bin, base_from_camera };
     let rejected =

@@ -17,7 +17,7 @@ use zerobp_cad::store::ModelBody;
 use zerobp_core::frame::bin::BinPrior;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::metrics::ObjectModel;
-use zerobp_pipeline::judge::{Judge, judge_pick};
+use zerobp_pipeline::judge::{Judge, TrueScene, judge_pick};
 use zerobp_pipeline::{CycleFrame, PickSettings, PipelineParams, pick_in_frame};
 use zerobp_sim::scene::{LiveBin, SimPart};
 
@@ -150,9 +150,12 @@ pub fn run_cell(
                         opening,
                         &part.gripper,
                         &approach,
-                        &truths,
-                        &bin,
-                        &base_from_camera,
+                        &TrueScene {
+                            truths: &truths,
+                            other_parts: &[],
+                            bin: &bin,
+                            base_from_camera: &base_from_camera,
+                        },
                     );
                     match (v.is_good(), v.target) {
                         (true, Some((k, _))) => {

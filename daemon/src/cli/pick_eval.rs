@@ -38,9 +38,11 @@ use zerobp_core::geometry::cloud::voxel_subsample;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{
     ApproachLimits, GraspHurdle, Gripper, PickChoice, PickModel, PickParams, PickScene, PickStrategy, PoseCandidate,
-    Rejection, check_grasp_pose, choose_grasp,
+    Rejection, choose_grasp,
 };
 use zerobp_core::metrics::{Estimate, ImageGt, ObjectModel};
+
+use zerobp_pipeline::judge::{Judge, TrueScene, judge_pick};
 
 use crate::parts::{OwnCup, find_grasp_file, resolve_grasps};
 
@@ -352,39 +354,40 @@ impl Ctx<'_> {
             t.wrong_pose += 1;
             return;
         };
-        // The nearest ground-truth instance of that part.
-        let best = gt
+        // The judge of the closed-loop cell, on the instances of that part;
+        // the other parts' instances are obstacles too.
+        let truths: Vec<Rigid3> =
+            gt.instances.iter().filter(|g| g.obj_id == cand.model_id).map(|g| g.camera_from_model).collect();
+        let other_parts: Vec<Point3<f64>> = gt
             .instances
             .iter()
-            .enumerate()
-            .filter(|(_, g)| g.obj_id == cand.model_id)
-            .map(|(k, g)| (k, model.error(&cand.camera_from_model, &g.camera_from_model)))
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        let Some((target, err)) = best.filter(|(_, e)| *e < self.threshold * model.diameter_m()) else {
+            .filter(|g| g.obj_id != cand.model_id)
+            .filter_map(|g| self.obstacles.get(&g.obj_id).map(|pts| (g, pts)))
+            .flat_map(|(g, pts)| pts.iter().map(move |p| g.camera_from_model * p))
+            .collect();
+        let judge = Judge {
+            model,
+            surface: &self.obstacles[&cand.model_id],
+            threshold: self.threshold,
+            contact_m: 0.003,
+            params: self.params,
+        };
+        let opening = self.models.get(&cand.model_id).and_then(|m| m.grasps().get(c.grasp)).and_then(|g| g.opening_m);
+        let approach = self.approaches.get(&cand.model_id).copied().unwrap_or_default();
+        let truth =
+            TrueScene { truths: &truths, other_parts: &other_parts, bin, base_from_camera: scene.base_from_camera };
+        let v =
+            judge_pick(&judge, &cand.camera_from_model, &c.camera_from_gripper, opening, gripper, &approach, &truth);
+        let Some((_, err)) = v.target else {
             t.wrong_pose += 1;
             return;
         };
-        let true_pose = gt.instances[target].camera_from_model;
-        let own = &self.obstacles[&cand.model_id];
-        let tcp = Point3::from(c.camera_from_gripper.translation.vector);
-        if own.iter().any(|p| (true_pose * p - tcp).norm() < 0.003) {
+        if v.in_contact {
             t.in_contact += 1;
         }
-        let obstacles: Vec<Point3<f64>> = gt
-            .instances
-            .iter()
-            .enumerate()
-            .filter(|(k, _)| *k != target)
-            .filter_map(|(_, g)| self.obstacles.get(&g.obj_id).map(|pts| (g, pts)))
-            .flat_map(|(g, pts)| pts.iter().map(move |p| g.camera_from_model * p))
-            .collect();
-        let opening = self.models.get(&cand.model_id).and_then(|m| m.grasps().get(c.grasp)).and_then(|g| g.opening_m);
-        let approach = self.approaches.get(&cand.model_id).copied().unwrap_or_default();
-        let gt_scene = PickScene { points_in_camera: &obstacles, bin, base_from_camera: scene.base_from_camera };
-        match check_grasp_pose(&c.camera_from_gripper, opening, gripper, &approach, &obstacles, &gt_scene, self.params)
-        {
-            Ok(_) => t.successes += 1,
-            Err(r) => *t.gt_rejected.entry(rejection_name(r).into()).or_default() += 1,
+        match v.rejected {
+            None => t.successes += 1,
+            Some(r) => *t.gt_rejected.entry(rejection_name(r).into()).or_default() += 1,
         }
         tracing::trace!(err_mm = err * 1e3, "chosen estimate");
     }
