@@ -38,7 +38,10 @@ vis = []
 for p in parts:
     name = os.path.basename(p)[:-4]
     s = json.load(open(os.path.join(out, name + ".json")))
+    hurdles = ", ".join(f"{k} {v}" for k, v in s.get("nograsp_hurdles", {}).items())
     nop = ", ".join(f"{k} {v}" for k, v in s["nopicks"].items()) or "-"
+    if hurdles:
+        nop += f" (NoGrasp: {hurdles})"
     print(f"| {name} | {s['triggers']} | {s['good_picks']} | {s['wrong_picks']} | {nop} | {s['parts_start']} → {s['parts_left']} "
           f"| {100*s['cleared_mean']:.0f} % | {100*s['good_pick_rate_until_2_left']:.0f} % | {s['vision_ms_p50']:.0f} / {s['vision_ms_p99']:.0f} | {s['capture_ms_p50']:.0f} |")
     tot["t"] += s["triggers"]; tot["g"] += s["good_picks"]; tot["w"] += s["wrong_picks"]

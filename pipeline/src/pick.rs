@@ -108,6 +108,8 @@ pub struct FramePick {
 #[derive(Debug, Clone, PartialEq)]
 pub struct NoPick {
     pub reason: NoPickReason,
+    /// For NoGrasp: the grasp test that rejected the most grasps.
+    pub hurdle: Option<GraspHurdle>,
     pub text: String,
 }
 
@@ -140,7 +142,7 @@ pub fn pick_in_frame(
         segments,
         candidates: Vec::new(),
         found: 0,
-        outcome: Err(NoPick { reason, text }),
+        outcome: Err(NoPick { reason, hurdle: None, text }),
     };
     let (det, segs) = match segment_frame(df, prior, Some(model.diameter_m), params) {
         Ok(r) => r,
@@ -171,13 +173,14 @@ pub fn pick_in_frame(
         Ok(c) => Ok(c),
         Err(np) if np.reason == GraspHurdle::NoCandidates => Err(NoPick {
             reason: NoPickReason::NoPose,
+            hurdle: None,
             text: format!(
                 "no pose verified among {} regions ({found} registered, none scoring ≥ {})",
                 segs.len(),
                 pick.min_score
             ),
         }),
-        Err(np) => Err(NoPick { reason: NoPickReason::NoGrasp, text: np.to_string() }),
+        Err(np) => Err(NoPick { reason: NoPickReason::NoGrasp, hurdle: Some(np.reason), text: np.to_string() }),
     };
     FramePick { detection: Some(det), segments: segs.len(), candidates: cands, found, outcome }
 }

@@ -47,6 +47,8 @@ pub struct BinRun {
     pub wrong_picks: u32,
     /// NoPick answers by reason.
     pub nopicks: BTreeMap<String, u32>,
+    /// NoPick(NoGrasp) answers by the grasp test that rejected most grasps.
+    pub nograsp_hurdles: BTreeMap<String, u32>,
     /// Wrong picks by what the judge found.
     pub wrong: BTreeMap<String, u32>,
 }
@@ -61,6 +63,7 @@ pub struct Summary {
     pub good_picks: u32,
     pub wrong_picks: u32,
     pub nopicks: BTreeMap<String, u32>,
+    pub nograsp_hurdles: BTreeMap<String, u32>,
     pub parts_start: usize,
     pub parts_left: usize,
     /// Picks until fewer than 2 parts remained: good ones over triggers.
@@ -137,6 +140,9 @@ pub fn run_cell(
             let status = match &result.outcome {
                 Err(np) => {
                     *run.nopicks.entry(format!("{:?}", np.reason)).or_default() += 1;
+                    if let Some(h) = np.hurdle {
+                        *run.nograsp_hurdles.entry(format!("{h:?}")).or_default() += 1;
+                    }
                     streak += 1;
                     format!("NoPick({:?})", np.reason)
                 }
@@ -200,6 +206,9 @@ pub fn run_cell(
         for (k, v) in &run.nopicks {
             *summary.nopicks.entry(k.clone()).or_default() += v;
         }
+        for (k, v) in &run.nograsp_hurdles {
+            *summary.nograsp_hurdles.entry(k.clone()).or_default() += v;
+        }
         summary.parts_start += run.parts_start;
         summary.parts_left += run.parts_left;
         summary.bins.push(run);
@@ -216,13 +225,14 @@ pub fn run_cell(
 /// Prints the summary and writes it as JSON when asked.
 pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
     println!(
-        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?}; parts {} → {} ({:.0} % cleared on average); \
+        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}); parts {} → {} ({:.0} % cleared on average); \
          good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
         s.part,
         s.triggers,
         s.good_picks,
         s.wrong_picks,
         s.nopicks,
+        s.nograsp_hurdles,
         s.parts_start,
         s.parts_left,
         100.0 * s.cleared_mean,
