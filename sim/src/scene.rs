@@ -135,14 +135,20 @@ fn bbox_of(mask: &[u8], w: u32) -> [i32; 4] {
 
 /// Synthesises image `seed` of `part`.
 pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<SceneOutput, SimError> {
+    let (count, bin, camera_from_bin) = draw_scene(part, cfg, seed)?;
+    let pile = drop_pile(&part.collider, part.diameter_m, &bin, &PileParams { count, seed, ..cfg.pile })?;
+    Ok(render_scene(part, cfg, &bin, camera_from_bin, &pile.bin_from_model, seed, (pile.steps, pile.settled)))
+}
+
+/// What a seed decides before the pile falls: the part count, the bin and
+/// the camera, jittered about its nominal pose above the bin.
+fn draw_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<(usize, BinSpec, Rigid3), SimError> {
     if cfg.count_min == 0 || cfg.count_min > cfg.count_max {
         return Err(SimError::BadCount { min: cfg.count_min, max: cfg.count_max });
     }
     let mut rng = SplitMix64::new(seed ^ 0x5ce7e);
     let count = cfg.count_min + rng.below(cfg.count_max - cfg.count_min + 1);
     let bin = cfg.bin.unwrap_or_else(|| BinSpec::for_parts(part.diameter_m, cfg.count_max));
-    let pile = drop_pile(&part.collider, part.diameter_m, &bin, &PileParams { count, seed, ..cfg.pile })?;
-
     let nominal = camera_above(&bin, cfg.intrinsics);
     let mut jitter = || 2.0 * rng.next_f64() - 1.0;
     let tilt = UnitQuaternion::from_euler_angles(
@@ -151,8 +157,7 @@ pub fn synth_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<Scene
         jitter() * cfg.camera_jitter_deg.to_radians(),
     );
     let shift = Vector3::new(jitter(), jitter(), jitter()) * cfg.camera_jitter_m;
-    let camera_from_bin = Rigid3::from_parts(shift.into(), tilt) * nominal;
-    Ok(render_scene(part, cfg, &bin, camera_from_bin, &pile.bin_from_model, seed, (pile.steps, pile.settled)))
+    Ok((count, bin, Rigid3::from_parts(shift.into(), tilt) * nominal))
 }
 
 /// Renders the parts at `bin_from_model` in `bin` from `camera_from_bin`,
@@ -224,23 +229,9 @@ impl LiveBin {
     /// bin, camera jitter), and keeps it ([`LiveBin::into_part`] gives the
     /// part back for the next bin).
     pub fn new(part: SimPart, cfg: &SceneConfig, seed: u64) -> Result<Self, SimError> {
-        if cfg.count_min == 0 || cfg.count_min > cfg.count_max {
-            return Err(SimError::BadCount { min: cfg.count_min, max: cfg.count_max });
-        }
-        let mut rng = SplitMix64::new(seed ^ 0x5ce7e);
-        let count = cfg.count_min + rng.below(cfg.count_max - cfg.count_min + 1);
-        let bin = cfg.bin.unwrap_or_else(|| BinSpec::for_parts(part.diameter_m, cfg.count_max));
+        let (count, bin, camera_from_bin) = draw_scene(&part, cfg, seed)?;
         let (pile, steps, settled) =
             LivePile::drop(&part.collider, part.diameter_m, &bin, &PileParams { count, seed, ..cfg.pile })?;
-        let nominal = camera_above(&bin, cfg.intrinsics);
-        let mut jitter = || 2.0 * rng.next_f64() - 1.0;
-        let tilt = UnitQuaternion::from_euler_angles(
-            jitter() * cfg.camera_jitter_deg.to_radians(),
-            jitter() * cfg.camera_jitter_deg.to_radians(),
-            jitter() * cfg.camera_jitter_deg.to_radians(),
-        );
-        let shift = Vector3::new(jitter(), jitter(), jitter()) * cfg.camera_jitter_m;
-        let camera_from_bin = Rigid3::from_parts(shift.into(), tilt) * nominal;
         Ok(Self { part, cfg: *cfg, bin, camera_from_bin, pile, physics: (steps, settled) })
     }
 
