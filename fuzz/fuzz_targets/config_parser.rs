@@ -1,4 +1,4 @@
-//! The daemon's TOML configuration (`Config::parse`, daemon/src/config.rs,
+//! The daemon's TOML configuration (`Config::parse`, daemon/src/serve/config.rs,
 //! included by path: the daemon is a binary crate) on arbitrary text.
 //!
 //! Invariants: no panic; every error names the file ("fuzz.toml"); a
@@ -7,13 +7,15 @@
 #![no_main]
 
 #[allow(dead_code)]
-#[path = "../../daemon/src/config.rs"]
+#[path = "../../daemon/src/serve/config.rs"]
 mod config;
 
 /// What config.rs uses from the rest of the daemon crate (mirrors
-/// daemon/src/can_link.rs; add here what config.rs starts to use).
-mod can_link {
-    pub const MAX_BASE_ID: u16 = 0x7F7;
+/// daemon/src/serve/can_link.rs; add here what config.rs starts to use).
+mod serve {
+    pub mod can_link {
+        pub const MAX_BASE_ID: u16 = 0x7F7;
+    }
 }
 
 use libfuzzer_sys::fuzz_target;
