@@ -134,9 +134,8 @@ pub fn resolve_grasps(
             bail!("{} has no grasp for gripper '{gripper}'", path.display());
         }
     }
-    let (cup, grasps) =
-        auto_suction(points, normals, None, &own_cup.radii_m, own_cup.length_m, &AutoGraspParams::default())
-            .context("suction cup")?;
+    let (cup, grasps) = auto_suction(points, normals, &own_cup.radii_m, own_cup.length_m, &AutoGraspParams::default())
+        .context("suction cup")?;
     Ok(PartGrasps {
         gripper: cup,
         grasps,

@@ -146,18 +146,6 @@ pub struct PartModel {
     fpfh: Arc<FpfhRegistrar>,
 }
 
-#[derive(Debug)]
-struct SharedFpfh(Arc<FpfhRegistrar>);
-
-impl Registrar for SharedFpfh {
-    fn name(&self) -> &str {
-        self.0.name()
-    }
-    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
-        self.0.register(scene_points)
-    }
-}
-
 impl PartModel {
     /// The part with the FPFH backend. `what` names it in errors and logs.
     pub fn new(part: &PreparedPart<'_>, params: &PipelineParams, what: &str) -> Result<Self, PartError> {
@@ -178,7 +166,7 @@ impl PartModel {
         tracing::info!(part = %what, near_symmetries = near_symmetries.len(), "registration model ready");
         let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
         Ok(Self {
-            registrar: Box::new(SharedFpfh(fpfh.clone())),
+            registrar: Box::new(fpfh.clone()),
             tree: KdTree3::new(&points),
             dense_tree: KdTree3::new(part.samples),
             dense_points: part.samples.to_vec(),

@@ -28,22 +28,18 @@ pub const AUTO_CUP_ENOUGH: usize = 3;
 
 /// Automatic suction grasps on the flat patches of a part's surface.
 ///
-/// With `cup` given, that cup; else zerobp's own cup (`length_m` long) at
-/// the largest of `radii_m` (the standard ones: [`AUTO_CUP_RADII_M`]) that
+/// zerobp's own cup (`length_m` long) at the largest of `radii_m` (the standard ones: [`AUTO_CUP_RADII_M`]) that
 /// finds at least [`AUTO_CUP_ENOUGH`] patches, or the radius that finds
 /// most. The daemon and the grasp benchmark both choose this way.
 pub fn auto_suction(
     points: &[Point3<f64>],
     normals: &[Vector3<f64>],
-    cup: Option<&Gripper>,
     radii_m: &[f64],
     length_m: f64,
     params: &AutoGraspParams,
 ) -> Result<(Gripper, Vec<Grasp>), zerobp_core::grasp::GraspError> {
-    let candidates: Vec<Gripper> = match cup {
-        Some(g) => vec![g.clone()],
-        None => radii_m.iter().map(|&r| Gripper::try_suction("suction", r, length_m)).collect::<Result<_, _>>()?,
-    };
+    let candidates: Vec<Gripper> =
+        radii_m.iter().map(|&r| Gripper::try_suction("suction", r, length_m)).collect::<Result<_, _>>()?;
     let mut best: Option<(Gripper, Vec<Grasp>)> = None;
     for g in candidates {
         let found = default_suction_grasps(points, normals, &g, params);

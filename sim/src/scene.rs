@@ -259,16 +259,6 @@ impl LiveBin {
         removed
     }
 
-    /// The bin's frame as the camera sees it.
-    pub fn camera_from_bin(&self) -> Rigid3 {
-        self.camera_from_bin
-    }
-
-    /// The bin box.
-    pub fn bin(&self) -> BinSpec {
-        self.bin
-    }
-
     /// The part, for the next bin.
     pub fn into_part(self) -> SimPart {
         self.part

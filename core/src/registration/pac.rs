@@ -497,6 +497,22 @@ pub trait Registrar: Send + Sync + std::fmt::Debug {
     }
 }
 
+/// A shared backend is a backend (one part's FPFH side serving both as its
+/// registrar and as the learned backend's fallback).
+impl<T: Registrar + ?Sized> Registrar for std::sync::Arc<T> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
+        (**self).register(scene_points)
+    }
+
+    fn concurrent(&self) -> bool {
+        (**self).concurrent()
+    }
+}
+
 /// The handcrafted backend behind the seam: FPFH descriptors with
 /// position-aware reweighting ([`register`]).
 #[derive(Debug)]

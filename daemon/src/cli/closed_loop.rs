@@ -8,7 +8,7 @@
 //! a row without a good pick, or after `--max-triggers`.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -33,13 +33,11 @@ pub struct CellArgs {
     pub max_triggers: u32,
     pub nopick_limit: u32,
     pub detect_bin: bool,
-    pub summary_json: Option<PathBuf>,
 }
 
-/// One bin's run.
+/// What happened to the triggers of one bin, or of all bins together.
 #[derive(Debug, Default, Clone, Serialize)]
-pub struct BinRun {
-    pub seed: u64,
+pub struct Tally {
     pub parts_start: usize,
     pub parts_left: usize,
     pub triggers: u32,
@@ -53,19 +51,46 @@ pub struct BinRun {
     pub wrong: BTreeMap<String, u32>,
 }
 
-/// The summary `--summary-json` writes.
+impl Tally {
+    fn add(&mut self, other: &Tally) {
+        self.parts_start += other.parts_start;
+        self.parts_left += other.parts_left;
+        self.triggers += other.triggers;
+        self.good_picks += other.good_picks;
+        self.wrong_picks += other.wrong_picks;
+        for (mine, theirs) in [
+            (&mut self.nopicks, &other.nopicks),
+            (&mut self.nograsp_hurdles, &other.nograsp_hurdles),
+            (&mut self.wrong, &other.wrong),
+        ] {
+            for (k, v) in theirs {
+                *mine.entry(k.clone()).or_default() += v;
+            }
+        }
+    }
+}
+
+fn count(map: &mut BTreeMap<String, u32>, key: String) {
+    *map.entry(key).or_default() += 1;
+}
+
+/// One bin's run.
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct BinRun {
+    pub seed: u64,
+    #[serde(flatten)]
+    pub tally: Tally,
+}
+
+/// The summary `--summary-json` writes: the bins' tallies added up (at the
+/// top level), rates, times, and each bin.
 #[derive(Debug, Default, Serialize)]
 pub struct Summary {
     pub part: String,
     pub image: [u32; 2],
     pub bin_detected: bool,
-    pub triggers: u32,
-    pub good_picks: u32,
-    pub wrong_picks: u32,
-    pub nopicks: BTreeMap<String, u32>,
-    pub nograsp_hurdles: BTreeMap<String, u32>,
-    pub parts_start: usize,
-    pub parts_left: usize,
+    #[serde(flatten)]
+    pub total: Tally,
     /// Picks until fewer than 2 parts remained: good ones over triggers.
     pub good_pick_rate_until_2_left: f64,
     /// Share of each bin's parts picked, averaged over the bins.
@@ -116,7 +141,7 @@ pub fn run_cell(
     for b in 0..a.bins {
         let seed = a.seed.wrapping_add(b as u64);
         let mut live = LiveBin::new(sim_part, &cfg, seed).with_context(|| format!("bin {} of {name}", b + 1))?;
-        let mut run = BinRun { seed, parts_start: live.parts_left(), ..BinRun::default() };
+        let mut run = Tally { parts_start: live.parts_left(), ..Tally::default() };
         let mut streak = 0;
         while run.triggers < a.max_triggers && streak < a.nopick_limit {
             let left = live.parts_left();
@@ -137,14 +162,13 @@ pub fn run_cell(
             let ms = t.elapsed().as_secs_f64() * 1e3;
             vision_ms.push(ms);
             let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
-            let status = match &result.outcome {
+            let (good, status) = match &result.outcome {
                 Err(np) => {
-                    *run.nopicks.entry(format!("{:?}", np.reason)).or_default() += 1;
+                    count(&mut run.nopicks, format!("{:?}", np.reason));
                     if let Some(h) = np.hurdle {
-                        *run.nograsp_hurdles.entry(format!("{h:?}")).or_default() += 1;
+                        count(&mut run.nograsp_hurdles, format!("{h:?}"));
                     }
-                    streak += 1;
-                    format!("NoPick({:?})", np.reason)
+                    (false, format!("NoPick({:?})", np.reason))
                 }
                 Ok(c) => {
                     let cand = &result.candidates[c.candidate];
@@ -167,8 +191,7 @@ pub fn run_cell(
                         (true, Some((k, _))) => {
                             live.pick(ids[k]);
                             run.good_picks += 1;
-                            streak = 0;
-                            "good pick".to_string()
+                            (true, "good pick".to_string())
                         }
                         _ => {
                             let why = match (v.target, v.in_contact, v.rejected) {
@@ -177,17 +200,17 @@ pub fn run_cell(
                                 (_, _, Some(r)) => format!("{r:?} in the true scene"),
                                 _ => "judged bad".to_string(),
                             };
-                            *run.wrong.entry(why.clone()).or_default() += 1;
+                            count(&mut run.wrong, why.clone());
                             run.wrong_picks += 1;
-                            streak += 1;
-                            format!("WRONG pick ({why})")
+                            (false, format!("WRONG pick ({why})"))
                         }
                     }
                 }
             };
+            streak = if good { 0 } else { streak + 1 };
             if left >= 2 {
                 triggers_until_2 += 1;
-                good_until_2 += u32::from(status == "good pick");
+                good_until_2 += u32::from(good);
             }
             eprintln!(
                 "[bin {}/{} trigger {}] {status}; {} parts were in the bin; vision {ms:.0} ms, capture {:.0} ms",
@@ -200,18 +223,8 @@ pub fn run_cell(
         }
         run.parts_left = live.parts_left();
         cleared.push(1.0 - run.parts_left as f64 / run.parts_start.max(1) as f64);
-        summary.triggers += run.triggers;
-        summary.good_picks += run.good_picks;
-        summary.wrong_picks += run.wrong_picks;
-        for (k, v) in &run.nopicks {
-            *summary.nopicks.entry(k.clone()).or_default() += v;
-        }
-        for (k, v) in &run.nograsp_hurdles {
-            *summary.nograsp_hurdles.entry(k.clone()).or_default() += v;
-        }
-        summary.parts_start += run.parts_start;
-        summary.parts_left += run.parts_left;
-        summary.bins.push(run);
+        summary.total.add(&run);
+        summary.bins.push(BinRun { seed, tally: run });
         sim_part = live.into_part();
     }
     summary.good_pick_rate_until_2_left = good_until_2 as f64 / triggers_until_2.max(1) as f64;
@@ -228,13 +241,13 @@ pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
         "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}); parts {} → {} ({:.0} % cleared on average); \
          good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
         s.part,
-        s.triggers,
-        s.good_picks,
-        s.wrong_picks,
-        s.nopicks,
-        s.nograsp_hurdles,
-        s.parts_start,
-        s.parts_left,
+        s.total.triggers,
+        s.total.good_picks,
+        s.total.wrong_picks,
+        s.total.nopicks,
+        s.total.nograsp_hurdles,
+        s.total.parts_start,
+        s.total.parts_left,
         100.0 * s.cleared_mean,
         100.0 * s.good_pick_rate_until_2_left,
         s.vision_ms_p50,

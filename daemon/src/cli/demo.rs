@@ -95,10 +95,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     );
     if a.closed_loop {
         let params = zerobp_pipeline::PipelineParams {
-            budget: zerobp_pipeline::params::Budget {
-                threads: crate::paths::default_threads(),
-                ..zerobp_pipeline::params::Budget::for_instances(8)
-            },
+            budget: crate::serve::worker::serving_budget(crate::serve::config::CycleConfig::default().max_instances),
             ..zerobp_pipeline::PipelineParams::default()
         };
         let settings = zerobp_pipeline::PickSettings::default();
@@ -111,11 +108,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             max_triggers: a.max_triggers,
             nopick_limit: a.nopick_limit,
             detect_bin: a.detect_bin,
-            summary_json: a.summary_json.clone(),
         };
         let summary =
             crate::cli::closed_loop::run_cell(&name, &prepared.model.body, &loaded, &params, &settings, &cell)?;
-        return crate::cli::closed_loop::report(&summary, cell.summary_json.as_deref());
+        return crate::cli::closed_loop::report(&summary, a.summary_json.as_deref());
     }
     let camera = SimCamera::new(&name, &mesh, [lo, hi], a.seed, a.scale)?;
     eprintln!("camera: {}", crate::serve::camera::Camera::describe(&camera));

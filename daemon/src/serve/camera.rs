@@ -205,12 +205,7 @@ impl Camera for ExecCamera {
 
 /// Reads `depth.png` + `camera.json` (fx, fy, cx, cy, depth_scale) from `dir`.
 pub fn read_depth_dir(dir: &Path) -> Result<DepthFrame> {
-    read_depth_files(&dir.join("depth.png"), &dir.join("camera.json"))
-}
-
-/// A depth frame from a 16-bit depth PNG and its `camera.json`.
-pub fn read_depth_files(depth: &Path, camera_json: &Path) -> Result<DepthFrame> {
-    Ok(zerobp_bop::frames::read_depth_files(depth, camera_json)?)
+    Ok(zerobp_bop::frames::read_depth_files(&dir.join("depth.png"), &dir.join("camera.json"))?)
 }
 
 #[cfg(test)]

@@ -41,7 +41,7 @@ use zerobp_protocol::can::{CanCodec, CanError, CanFrame, End};
 use zerobp_protocol::{FrameDecoder, encode_frame};
 
 use crate::serve::cycle::{Clock, MonotonicClock};
-use crate::serve::port::{LinkEvent, Outgoing, Port, wait_to_reopen};
+use crate::serve::port::{LinkEvent, Outgoing, Port, open_port};
 
 /// Longest a single frame may wait for the transmit queue before the link
 /// is declared down (a bus nobody acknowledges on fills the queue).
@@ -161,20 +161,8 @@ pub async fn run_bus_link<O: BusOpener>(
     let iface = opener.interface().to_string();
     let mut reported_down = false;
     loop {
-        let mut bus = match opener.open() {
-            Ok(b) => b,
-            Err(e) => {
-                if !reported_down {
-                    reported_down = true;
-                    let _ = events.send(LinkEvent::Down(format!("cannot open {what}: {e}"))).await;
-                }
-                if !wait_to_reopen(reopen, &events, &mut outgoing).await {
-                    return;
-                }
-                continue;
-            }
-        };
-        let _ = events.send(LinkEvent::Up(what.clone())).await;
+        let opened = open_port(&what, || opener.open(), reopen, &events, &mut outgoing, &mut reported_down).await;
+        let Some(mut bus) = opened else { return };
         // A new codec per opening: a transfer torn by the outage is discarded.
         let mut codec = CanCodec::new(base, fd, end);
         let why = 'open: loop {

@@ -17,7 +17,7 @@ use tokio::sync::mpsc;
 use zerobp_protocol::{FrameDecoder, encode_frame};
 
 use crate::serve::cycle::Clock;
-use crate::serve::port::wait_to_reopen;
+use crate::serve::port::open_port;
 pub use crate::serve::port::{LinkEvent, Outgoing, Port};
 
 /// How to (re)open the port.
@@ -78,20 +78,8 @@ pub async fn run_link(
     let what = opener.describe();
     let mut reported_down = false;
     loop {
-        let mut port = match opener.open() {
-            Ok(p) => p,
-            Err(e) => {
-                if !reported_down {
-                    reported_down = true;
-                    let _ = events.send(LinkEvent::Down(format!("cannot open {what}: {e}"))).await;
-                }
-                if !wait_to_reopen(reopen, &events, &mut outgoing).await {
-                    return;
-                }
-                continue;
-            }
-        };
-        let _ = events.send(LinkEvent::Up(what.clone())).await;
+        let opened = open_port(&what, || opener.open(), reopen, &events, &mut outgoing, &mut reported_down).await;
+        let Some(mut port) = opened else { return };
         let mut decoder = FrameDecoder::new();
         let mut buf = [0u8; 512];
         let why = loop {

@@ -54,3 +54,35 @@ pub async fn wait_to_reopen(
         }
     }
 }
+
+/// Opens the port with `open`, retrying every `reopen` (a message that
+/// arrives meanwhile is reported expired): the first failure since the link
+/// was last up is reported `Down` once (`reported_down` remembers it
+/// across calls), and success is reported `Up`. `None`: `outgoing` closed
+/// while waiting (shutdown). Shared by the serial and the CAN link.
+pub async fn open_port<P, E: std::fmt::Display>(
+    what: &str,
+    mut open: impl FnMut() -> Result<P, E>,
+    reopen: Duration,
+    events: &mpsc::Sender<LinkEvent>,
+    outgoing: &mut mpsc::Receiver<Outgoing>,
+    reported_down: &mut bool,
+) -> Option<P> {
+    loop {
+        match open() {
+            Ok(p) => {
+                let _ = events.send(LinkEvent::Up(what.to_string())).await;
+                return Some(p);
+            }
+            Err(e) => {
+                if !*reported_down {
+                    *reported_down = true;
+                    let _ = events.send(LinkEvent::Down(format!("cannot open {what}: {e}"))).await;
+                }
+                if !wait_to_reopen(reopen, events, outgoing).await {
+                    return None;
+                }
+            }
+        }
+    }
+}

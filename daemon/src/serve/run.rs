@@ -117,10 +117,7 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
         Some(p) => crate::parts::read_pipeline_params(p).context("estimator.params")?,
         None => zerobp_pipeline::PipelineParams::default(),
     };
-    params.budget = zerobp_pipeline::params::Budget {
-        threads: crate::paths::default_threads(),
-        ..zerobp_pipeline::params::Budget::for_instances(cfg.cycle.max_instances)
-    };
+    params.budget = crate::serve::worker::serving_budget(cfg.cycle.max_instances);
     est.params = params;
     est.overlay_dir = cfg.output.overlay_dir.clone();
     est.pick = crate::serve::worker::PickConfig {

@@ -113,10 +113,7 @@ impl PacEstimator {
             // The daemon's default budget (cycle.max_instances = 8), one
             // registration thread per core.
             params: PipelineParams {
-                budget: zerobp_pipeline::params::Budget {
-                    threads: crate::paths::default_threads(),
-                    ..zerobp_pipeline::params::Budget::for_instances(8)
-                },
+                budget: serving_budget(crate::serve::config::CycleConfig::default().max_instances),
                 ..PipelineParams::default()
             },
             base,
@@ -169,6 +166,16 @@ struct Loader {
     params: PipelineParams,
     gripper: String,
     graphs: Option<Arc<zerobp_learned::PacGraphs>>,
+}
+
+/// The registration budget of a serving cycle: `max_instances` first-pass
+/// segments (`cycle.max_instances`), half as many second-pass
+/// registrations, one thread per core.
+pub fn serving_budget(max_instances: usize) -> zerobp_pipeline::params::Budget {
+    zerobp_pipeline::params::Budget {
+        threads: crate::paths::default_threads(),
+        ..zerobp_pipeline::params::Budget::for_instances(max_instances)
+    }
 }
 
 /// Loads model `name` of `store` as the daemon serves it: its grasps for
