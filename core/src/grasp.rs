@@ -47,6 +47,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::frame::bin::BinBox;
+use crate::frame::depth::DepthFrame;
 use crate::geometry::cloud::{farthest_point_sample, pca_normal};
 use crate::geometry::spatial::KdTree3;
 use crate::geometry::symmetry::{Symmetries, rotation_about};
@@ -385,145 +386,261 @@ pub fn expand_over_symmetries(grasps: &[Grasp], symmetries: &Symmetries, continu
 
 /// Settings of [`default_suction_grasps`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AutoGraspParams {
     /// Seeds spread over the surface by farthest-point sampling.
     pub seeds: usize,
-    /// Largest RMS distance of the patch under the cup to its plane.
-    pub max_flatness_rms_m: f64,
-    /// Surface within this distance of the seed's tangent plane (and facing
-    /// the same way within 20°) is the patch; surface further out in front
-    /// of it, within the cup's radius and length, obstructs the cup.
+    /// The cup lip's compliance: the largest spread of the surface heights
+    /// under the lip (highest minus lowest rim contact along the approach)
+    /// that the lip still seals on. A flat face has none; a tube of radius
+    /// R under a cup of radius r has r²/2R.
+    pub seal_tolerance_m: f64,
+    /// Surface within this distance in front of the cup's lip plane (and
+    /// within the cup's radius and length) obstructs the cup; the surface
+    /// under the cup may also lie this far off its expected height.
     pub plane_tolerance_m: f64,
+    /// Surface under the cup whose normal deviates more than this from the
+    /// approach is not the patch (an edge, the far side of a thin wall).
+    pub max_normal_deviation_deg: f64,
     /// Points on the cup's rim that must each have patch surface under them
-    /// (within 2.5 sample spacings): the cup is fully supported.
+    /// (within 2.5 sample spacings): the cup is fully supported. (Inside the
+    /// rim, rings of points a sample reach apart must be supported too: no
+    /// hole or slot under the cup.)
     pub rim_points: usize,
-    /// Grasps kept at most (the flattest).
+    /// Grasps kept at most (spread over the part's faces).
     pub max_grasps: usize,
 }
 
 impl Default for AutoGraspParams {
     fn default() -> Self {
-        Self { seeds: 1000, max_flatness_rms_m: 0.0005, plane_tolerance_m: 0.0015, rim_points: 24, max_grasps: 16 }
+        Self {
+            seeds: 1500,
+            seal_tolerance_m: 0.001,
+            plane_tolerance_m: 0.0015,
+            max_normal_deviation_deg: 40.0,
+            rim_points: 24,
+            max_grasps: 48,
+        }
     }
 }
 
-/// The documented default when a part has no grasp file: suction grasps at
-/// the centres of the flattest fully supported disc patches of the cup's
-/// radius on the model surface, approaching against the outward normal,
-/// flattest first (priority 1, 2, …), at least one radius apart.
+/// The documented default when a part has no grasp file: suction grasps
+/// where the cup seals — flat faces and curved surfaces alike — approaching
+/// against the surface normal, the best seal first (priority 1, 2, …),
+/// spread over the part's faces and at least one cup radius apart.
 ///
-/// A patch is the surface near a seed's tangent plane that faces the same
-/// way (the far side of a thin wall is not part of it); it must be flat
-/// (`max_flatness_rms_m`), cover every sector of the cup's disc, and no
-/// other surface of the part may lie in front of it within the cup's
-/// cylinder (radius and length) — the pick-time collision test ignores the
-/// target's own points, so this is where self-collision is excluded.
+/// At each seed (a surface sample) the cup's disc is laid on the tangent
+/// plane of the surface patch under it (the surface within the cup's radius
+/// that faces the same way within `max_normal_deviation_deg`; the far side
+/// of a thin wall is not part of it). The cup seals when every point of
+/// its rim has patch surface under it and those rim contacts differ in
+/// height by at most `seal_tolerance_m` (the lip's compliance: a flat face,
+/// or a tube or a dome wide enough for the cup), and the disc inside the
+/// rim is covered too (no hole or slot under the cup). The tool centre
+/// point is the lip's centre at first contact. No other surface of the part
+/// may lie in front of the lip within the cup's cylinder (radius and
+/// length) — the pick-time collision test ignores the target's own points,
+/// so this is where self-collision is excluded.
 ///
 /// `points_in_model`, `normals_in_model`: the prepared model's surface
 /// samples (N×3, metres) and outward unit normals. Returns no grasps for a
-/// gripper that is not a suction cup or a part with no flat patch of that
-/// size (it then needs a grasp file).
+/// gripper that is not a suction cup or a part with no patch that seals
+/// (it then needs a grasp file).
 pub fn default_suction_grasps(
     points_in_model: &[Point3<f64>],
     normals_in_model: &[Vector3<f64>],
     gripper: &Gripper,
     params: &AutoGraspParams,
 ) -> Vec<Grasp> {
-    let GripperShape::Suction { radius_m, length_m } = gripper.shape else {
-        return Vec::new();
-    };
-    if points_in_model.len() != normals_in_model.len() || points_in_model.len() < 3 {
-        return Vec::new();
+    GraspSurface::new(points_in_model, normals_in_model, params.seeds).suction_grasps(gripper, params)
+}
+
+/// A part's surface prepared for automatic grasps: its samples, their tree
+/// and the seeds, shared by every cup size tried.
+#[derive(Debug)]
+pub struct GraspSurface<'a> {
+    points: &'a [Point3<f64>],
+    normals: &'a [Vector3<f64>],
+    tree: KdTree3,
+    seeds: Vec<usize>,
+}
+
+impl<'a> GraspSurface<'a> {
+    /// `points`, `normals`: surface samples (N×3, metres) and outward unit
+    /// normals; `seeds`: how many grasp seeds to spread over them.
+    pub fn new(points: &'a [Point3<f64>], normals: &'a [Vector3<f64>], seeds: usize) -> Self {
+        let usable = points.len() == normals.len() && points.len() >= 3;
+        let seeds = if usable { farthest_point_sample(points, seeds, 0) } else { Vec::new() };
+        Self { points, normals, tree: KdTree3::new(if usable { points } else { &[] }), seeds }
     }
-    let tree = KdTree3::new(points_in_model);
-    let cos_agree = 20f64.to_radians().cos();
-    let tol = params.plane_tolerance_m;
-    let mut patches: Vec<(f64, Point3<f64>, Vector3<f64>)> = Vec::new();
-    for seed in farthest_point_sample(points_in_model, params.seeds, 0) {
-        let (p0, n0) = (points_in_model[seed], normals_in_model[seed]);
-        let patch: Vec<Point3<f64>> = tree
-            .within(&p0, radius_m * 1.05)
-            .iter()
-            .map(|nb| nb.index)
-            .filter(|&i| {
-                let d = points_in_model[i] - p0;
-                d.dot(&n0).abs() <= tol && normals_in_model[i].dot(&n0) > cos_agree
-            })
-            .map(|i| points_in_model[i])
-            .collect();
-        if patch.len() < 12 {
-            continue;
-        }
-        let Some(mut n) = pca_normal(patch.iter()) else {
-            continue;
+
+    /// [`default_suction_grasps`] for `gripper` (`params.seeds` is the
+    /// surface's, set at [`GraspSurface::new`]).
+    pub fn suction_grasps(&self, gripper: &Gripper, params: &AutoGraspParams) -> Vec<Grasp> {
+        let GripperShape::Suction { radius_m, length_m } = gripper.shape else {
+            return Vec::new();
         };
-        if n.dot(&n0) < 0.0 {
-            n = -n;
+        let (points_in_model, normals_in_model, tree) = (self.points, self.normals, &self.tree);
+        if self.seeds.is_empty() {
+            return Vec::new();
         }
-        let centroid = Point3::from(patch.iter().map(|p| p.coords).sum::<Vector3<f64>>() / patch.len() as f64);
-        let rms = (patch.iter().map(|p| (p - centroid).dot(&n).powi(2)).sum::<f64>() / patch.len() as f64).sqrt();
-        if rms > params.max_flatness_rms_m {
-            continue;
+        let cos_agree = params.max_normal_deviation_deg.to_radians().cos();
+        let tol = params.plane_tolerance_m;
+        let depth = params.seal_tolerance_m + tol;
+        let rim = params.rim_points.max(3);
+        let mut patches: Vec<(f64, f64, Point3<f64>, Vector3<f64>)> = Vec::new();
+        for &seed in &self.seeds {
+            let (p0, n0) = (points_in_model[seed], normals_in_model[seed]);
+            let facing = |i: usize, n: &Vector3<f64>| normals_in_model[i].dot(n) > cos_agree;
+            let patch: Vec<Point3<f64>> = tree
+                .within_unordered(&p0, radius_m * 1.05)
+                .iter()
+                .map(|nb| nb.index)
+                .filter(|&i| (points_in_model[i] - p0).dot(&n0).abs() <= depth && facing(i, &n0))
+                .map(|i| points_in_model[i])
+                .collect();
+            if patch.len() < 12 {
+                continue;
+            }
+            let Some(mut n) = pca_normal(patch.iter()) else {
+                continue;
+            };
+            if n.dot(&n0) < 0.0 {
+                n = -n;
+            }
+            let centroid = Point3::from(patch.iter().map(|p| p.coords).sum::<Vector3<f64>>() / patch.len() as f64);
+            let rms = (patch.iter().map(|p| (p - centroid).dot(&n).powi(2)).sum::<f64>() / patch.len() as f64).sqrt();
+            // The surface height (along n, from p0's tangent plane) under a
+            // point of the cup's disc: the patch sample nearest to it in the
+            // plane, within a few sample spacings.
+            let spacing = (std::f64::consts::PI * radius_m * radius_m / patch.len() as f64).sqrt();
+            let reach = (2.5 * spacing).max(0.001);
+            let u = least_aligned_axis(&n);
+            let u = (u - n * n.dot(&u)).normalize();
+            let v = n.cross(&u);
+            // The surface around the disc in the disc's own coordinates
+            // (along u, along v, height along n), binned by `reach`.
+            let cell = |x: f64| (x / reach).floor() as i64;
+            let mut bins: BTreeMap<(i64, i64), Vec<DiscSample>> = BTreeMap::new();
+            for nb in tree.within_unordered(&p0, radius_m + reach + depth) {
+                let d = points_in_model[nb.index] - p0;
+                let h = d.dot(&n);
+                if h.abs() <= depth && facing(nb.index, &n) {
+                    let (x, y) = (d.dot(&u), d.dot(&v));
+                    bins.entry((cell(x), cell(y))).or_default().push((x, y, h));
+                }
+            }
+            let height_under = |(qx, qy): (f64, f64)| -> Option<f64> {
+                let mut best: Option<(f64, f64)> = None;
+                for i in cell(qx) - 1..=cell(qx) + 1 {
+                    for j in cell(qy) - 1..=cell(qy) + 1 {
+                        for &(x, y, h) in bins.get(&(i, j)).map_or(&[][..], Vec::as_slice) {
+                            // Squared lateral distance: no square root per sample.
+                            let lateral = (x - qx).powi(2) + (y - qy).powi(2);
+                            if lateral <= reach * reach && best.is_none_or(|b| lateral < b.0) {
+                                best = Some((lateral, h));
+                            }
+                        }
+                    }
+                }
+                best.map(|b| b.1)
+            };
+            let circle = |r: f64, k: usize, count: usize| {
+                let t = std::f64::consts::TAU * k as f64 / count as f64;
+                (r * t.cos(), r * t.sin())
+            };
+            let Some(rim_heights) =
+                (0..rim).map(|k| height_under(circle(radius_m, k, rim))).collect::<Option<Vec<f64>>>()
+            else {
+                continue;
+            };
+            // No hole or slot under the cup: the disc's inside is covered,
+            // on rings at a quarter, half and three quarters of the radius,
+            // a sample reach apart.
+            let covered = [0.25, 0.5, 0.75].iter().all(|f| {
+                let ring = radius_m * f;
+                let count = ((std::f64::consts::TAU * ring / reach).ceil() as usize).max(6);
+                (0..count).all(|k| height_under(circle(ring, k, count)).is_some())
+            });
+            if !covered {
+                continue;
+            }
+            let top = rim_heights.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let spread = top - rim_heights.iter().copied().fold(f64::INFINITY, f64::min);
+            if spread > params.seal_tolerance_m {
+                continue;
+            }
+            // The lip's centre where the lip first touches the surface.
+            let lip = p0 + n * top;
+            let obstructed = points_in_model.iter().any(|p| {
+                let d = p - lip;
+                let h = d.dot(&n);
+                h > tol && h < length_m && (d - n * h).norm() < radius_m + tol
+            });
+            if !obstructed {
+                patches.push((spread, rms, lip, n));
+            }
         }
-        // The cup sits on the plane through the patch, under the seed.
-        let on_plane = p0 - n * (p0 - centroid).dot(&n);
-        // Full support: every point of the cup's rim has patch surface
-        // under it, within a few sample spacings.
-        let spacing = (std::f64::consts::PI * radius_m * radius_m / patch.len() as f64).sqrt();
-        let reach = (2.5 * spacing).max(0.001);
-        let u = least_aligned_axis(&n);
-        let u = (u - n * n.dot(&u)).normalize();
-        let v = n.cross(&u);
-        let supported = (0..params.rim_points.max(3)).all(|k| {
-            let t = std::f64::consts::TAU * k as f64 / params.rim_points.max(3) as f64;
-            let q = on_plane + (u * t.cos() + v * t.sin()) * radius_m;
-            tree.nearest(&q).is_some_and(|nb| {
-                let d = points_in_model[nb.index] - on_plane;
-                nb.distance <= reach && d.dot(&n).abs() <= tol && normals_in_model[nb.index].dot(&n) > cos_agree
-            })
-        });
-        if !supported {
-            continue;
+        // The best seal first; between equal seals, the flatter patch.
+        patches.sort_by(|a, b| (a.0 + a.1).total_cmp(&(b.0 + b.1)));
+        // Spread the grasps over the part's faces: group the patches by
+        // direction (25°) and take from the groups in turn, best first. A part
+        // lies on any of its faces in a bin; grasps all on one face would leave
+        // every part lying on that face unpickable.
+        let cos_group = 25f64.to_radians().cos();
+        let mut groups: Vec<Vec<(Point3<f64>, Vector3<f64>)>> = Vec::new();
+        for (_, _, p, n) in patches {
+            match groups.iter_mut().find(|g| g[0].1.dot(&n) > cos_group) {
+                Some(g) => g.push((p, n)),
+                None => groups.push(vec![(p, n)]),
+            }
         }
-        let obstructed = points_in_model.iter().any(|p| {
-            let d = p - on_plane;
-            let h = d.dot(&n);
-            h > tol && h < length_m && (d - n * h).norm() < radius_m + tol
-        });
-        if !obstructed {
-            patches.push((rms, on_plane, n));
+        let longest = groups.iter().map(Vec::len).max().unwrap_or(0);
+        let interleaved = (0..longest).flat_map(|k| groups.iter().filter_map(move |g| g.get(k).copied()));
+        let mut out: Vec<Grasp> = Vec::new();
+        for (p, n) in interleaved {
+            if out.len() >= params.max_grasps {
+                break;
+            }
+            if out.iter().any(|g| (Point3::from(g.model_from_grasp.translation.vector) - p).norm() < radius_m) {
+                continue;
+            }
+            let name = format!("auto-{}", out.len() + 1);
+            let priority = out.len() as u32 + 1;
+            if let Ok(g) = Grasp::from_approach(&name, &gripper.name, p, -n, None, priority, None) {
+                out.push(g);
+            }
         }
+        out
     }
-    patches.sort_by(|a, b| a.0.total_cmp(&b.0));
-    // Spread the grasps over the part's faces: group the patches by
-    // direction (25°) and take from the groups in turn, flattest first. A
-    // part lies on any of its faces in a bin; grasps all on one face would
-    // leave every part lying on that face unpickable.
-    let cos_group = 25f64.to_radians().cos();
-    let mut groups: Vec<Vec<(Point3<f64>, Vector3<f64>)>> = Vec::new();
-    for (_, p, n) in patches {
-        match groups.iter_mut().find(|g| g[0].1.dot(&n) > cos_group) {
-            Some(g) => g.push((p, n)),
-            None => groups.push(vec![(p, n)]),
-        }
+}
+
+/// A surface sample in a cup disc's coordinates: along u, along v, height.
+type DiscSample = (f64, f64, f64);
+
+/// The fraction of part orientations in which at least one of `grasps`
+/// (already expanded over the part's symmetries) approaches within
+/// `max_tilt_rad` of straight down: over a uniform sphere of "down"
+/// directions in the model frame (`directions` of them, Fibonacci). A part
+/// lying in a bin takes some of those orientations more often than others;
+/// this counts them alike.
+pub fn orientation_coverage(grasps: &[Grasp], max_tilt_rad: f64, directions: usize) -> f64 {
+    if grasps.is_empty() || directions == 0 {
+        return 0.0;
     }
-    let longest = groups.iter().map(Vec::len).max().unwrap_or(0);
-    let interleaved = (0..longest).flat_map(|k| groups.iter().filter_map(move |g| g.get(k).copied()));
-    let mut out: Vec<Grasp> = Vec::new();
-    for (p, n) in interleaved {
-        if out.len() >= params.max_grasps {
-            break;
-        }
-        if out.iter().any(|g| (Point3::from(g.model_from_grasp.translation.vector) - p).norm() < radius_m) {
-            continue;
-        }
-        let name = format!("auto-{}", out.len() + 1);
-        let priority = out.len() as u32 + 1;
-        if let Ok(g) = Grasp::from_approach(&name, &gripper.name, p, -n, None, priority, None) {
-            out.push(g);
-        }
-    }
-    out
+    let cos_tilt = max_tilt_rad.cos();
+    let approaches: Vec<Vector3<f64>> = grasps.iter().map(Grasp::approach_in_model).collect();
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    let covered = (0..directions)
+        .filter(|&k| {
+            let z = 1.0 - 2.0 * (k as f64 + 0.5) / directions as f64;
+            let r = (1.0 - z * z).sqrt();
+            let t = golden * k as f64;
+            let down = Vector3::new(r * t.cos(), r * t.sin(), z);
+            approaches.iter().any(|a| a.dot(&down) >= cos_tilt)
+        })
+        .count();
+    covered as f64 / directions as f64
 }
 
 /// Limits of the approach, per part.
@@ -637,6 +754,14 @@ pub struct PickParams {
     /// Largest distance of the grasp point from the base origin; `None`:
     /// no reach limit.
     pub max_reach_m: Option<f64>,
+    /// The surface under a suction cup must show in the measured depth
+    /// (when the scene has it): points of the cup's disc, projected into
+    /// the frame, must have measured depth within this distance of where
+    /// the pose puts them…
+    pub surface_tolerance_m: f64,
+    /// …for at least this share of the disc's points that have a
+    /// measurement (and half of them must have one).
+    pub surface_share: f64,
 }
 
 impl Default for PickParams {
@@ -651,6 +776,8 @@ impl Default for PickParams {
             clearance_cap_m: 0.03,
             wall_test_spacing_m: 0.005,
             max_reach_m: None,
+            surface_tolerance_m: 0.0025,
+            surface_share: 0.8,
         }
     }
 }
@@ -663,6 +790,9 @@ pub struct PickScene<'a> {
     pub points_in_camera: &'a [Point3<f64>],
     pub bin: &'a BinBox,
     pub base_from_camera: &'a Rigid3,
+    /// The measured depth, for the test that a suction cup's surface is
+    /// really there (`None`: not tested, e.g. against a ground-truth scene).
+    pub depth: Option<&'a DepthFrame>,
 }
 
 /// Grasps that fell at each hurdle (first failure counted).
@@ -674,6 +804,8 @@ pub struct RejectionCounts {
     pub too_tilted: usize,
     pub out_of_reach: usize,
     pub wall_collision: usize,
+    /// Suction grasps whose surface the measured depth does not show.
+    pub no_surface: usize,
     pub scene_collision: usize,
 }
 
@@ -681,11 +813,12 @@ impl std::fmt::Display for RejectionCounts {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} outside the bin, {} too tilted, {} out of reach, {} against the walls, {} against the scene, {} candidates without grasps",
+            "{} outside the bin, {} too tilted, {} out of reach, {} against the walls, {} without the surface in the depth, {} against the scene, {} candidates without grasps",
             self.outside_bin,
             self.too_tilted,
             self.out_of_reach,
             self.wall_collision,
+            self.no_surface,
             self.scene_collision,
             self.no_grasps
         )
@@ -703,6 +836,10 @@ pub enum Rejection {
     OutOfReach,
     /// The swept gripper comes closer to a wall or the floor than allowed.
     WallCollision,
+    /// The measured depth does not show the surface under the suction cup
+    /// where the pose puts it (a pose a few millimetres off, a grasp spot
+    /// over a gap, a symmetric twin turned by a tooth).
+    NoSurface,
     /// An obstacle point lies inside the swept gripper.
     SceneCollision,
 }
@@ -714,6 +851,7 @@ impl RejectionCounts {
             Rejection::TooTilted => self.too_tilted += 1,
             Rejection::OutOfReach => self.out_of_reach += 1,
             Rejection::WallCollision => self.wall_collision += 1,
+            Rejection::NoSurface => self.no_surface += 1,
             Rejection::SceneCollision => self.scene_collision += 1,
         }
     }
@@ -794,6 +932,11 @@ fn check_pose(
     if hits_wall {
         return Err(Rejection::WallCollision);
     }
+    if let (Some(df), GripperShape::Suction { radius_m, .. }) = (scene.depth, gripper.shape)
+        && !surface_shows(df, camera_from_gripper, radius_m, params)
+    {
+        return Err(Rejection::NoSurface);
+    }
     let grown = gripper.volumes(opening_m, approach.approach_distance_m, params.collision_margin_m);
     let clearance_m =
         scene_clearance(obstacles, &grown, camera_from_gripper, params).ok_or(Rejection::SceneCollision)?;
@@ -818,6 +961,8 @@ pub enum GraspHurdle {
     OutOfReach,
     /// Most grasps hit the bin walls or floor.
     WallCollision,
+    /// Most grasps' surface is not where the measured depth is.
+    NoSurface,
     /// Most grasps hit other parts.
     SceneCollision,
 }
@@ -851,6 +996,8 @@ pub struct PickChoice {
     /// Height of the grasp point above the bin floor.
     pub height_m: f64,
     pub tilt_rad: f64,
+    /// The grasp's rank under the pick strategy (higher is better).
+    pub rank: f64,
     /// (candidate, grasp) pairs evaluated, and how many passed.
     pub considered: usize,
     pub feasible: usize,
@@ -923,19 +1070,20 @@ pub fn choose_grasp(
         }
     }
 
-    let depth_ref = if iz > 0.0 { iz } else { 0.1 };
+    let depth_ref = depth_reference(iz);
     let key = |f: &Feasible| -> f64 {
-        match params.strategy {
-            PickStrategy::HighestPart => f.part_height_m,
-            PickStrategy::HighestGrasp => f.height_m,
-            PickStrategy::BestScore => candidates[f.candidate].score,
-            PickStrategy::Weighted { height, score, clearance, priority } => {
-                height * f.height_m / depth_ref
-                    + score * candidates[f.candidate].score
-                    + clearance * f.clearance_m.min(params.clearance_cap_m) / params.clearance_cap_m
-                    - priority * (f.priority.saturating_sub(1)) as f64
-            }
-        }
+        rank(
+            &params.strategy,
+            params.clearance_cap_m,
+            depth_ref,
+            Ranked {
+                part_height_m: f.part_height_m,
+                grasp_height_m: f.height_m,
+                score: candidates[f.candidate].score,
+                clearance_m: f.clearance_m,
+                priority: f.priority,
+            },
+        )
     };
     let best = feasible.iter().max_by(|a, b| {
         key(a)
@@ -963,19 +1111,69 @@ pub fn choose_grasp(
         clearance_m: best.clearance_m,
         height_m: best.height_m,
         tilt_rad: best.tilt_rad,
+        rank: key(best),
         considered,
         feasible: feasible.len(),
         rejections,
     })
 }
 
-fn dominant_reason(r: &RejectionCounts) -> GraspHurdle {
+/// The bin depth that normalises heights in the weighted rank (0.1 m for a
+/// bin of unknown height).
+fn depth_reference(inner_height_m: f64) -> f64 {
+    if inner_height_m > 0.0 { inner_height_m } else { 0.1 }
+}
+
+/// What a feasible grasp is ranked by.
+struct Ranked {
+    part_height_m: f64,
+    grasp_height_m: f64,
+    score: f64,
+    clearance_m: f64,
+    priority: u32,
+}
+
+/// A feasible grasp's rank under `strategy` (higher is better).
+fn rank(strategy: &PickStrategy, clearance_cap_m: f64, depth_ref: f64, r: Ranked) -> f64 {
+    match *strategy {
+        PickStrategy::HighestPart => r.part_height_m,
+        PickStrategy::HighestGrasp => r.grasp_height_m,
+        PickStrategy::BestScore => r.score,
+        PickStrategy::Weighted { height, score, clearance, priority } => {
+            height * r.grasp_height_m / depth_ref
+                + score * r.score
+                + clearance * r.clearance_m.min(clearance_cap_m) / clearance_cap_m
+                - priority * (r.priority.saturating_sub(1)) as f64
+        }
+    }
+}
+
+/// The highest [`PickChoice::rank`] any grasp on a part whose surface lies
+/// at most `highest_m` above the floor of `bin` can reach: its grasp point
+/// and centroid at that height, the best score (1), full clearance, the
+/// first priority. (The weighted rank's weights are taken as given; a
+/// negative weight counts as zero.) A pick-first cycle stops registering
+/// once a feasible grasp ranks at least this for every part not yet
+/// registered.
+pub fn rank_bound(params: &PickParams, bin: &BinBox, highest_m: f64) -> f64 {
+    match params.strategy {
+        PickStrategy::HighestPart | PickStrategy::HighestGrasp => highest_m,
+        PickStrategy::BestScore => 1.0,
+        PickStrategy::Weighted { height, score, clearance, .. } => {
+            height.max(0.0) * highest_m / depth_reference(bin.inner_m[2]) + score.max(0.0) + clearance.max(0.0)
+        }
+    }
+}
+
+/// The hurdle that rejected the most grasps (ties go to the later one).
+pub fn dominant_reason(r: &RejectionCounts) -> GraspHurdle {
     let ordered = [
         (r.no_grasps, GraspHurdle::NoGrasps),
         (r.outside_bin, GraspHurdle::OutsideBin),
         (r.too_tilted, GraspHurdle::TooTilted),
         (r.out_of_reach, GraspHurdle::OutOfReach),
         (r.wall_collision, GraspHurdle::WallCollision),
+        (r.no_surface, GraspHurdle::NoSurface),
         (r.scene_collision, GraspHurdle::SceneCollision),
     ];
     let mut best = ordered[0];
@@ -985,6 +1183,39 @@ fn dominant_reason(r: &RejectionCounts) -> GraspHurdle {
         }
     }
     best.1
+}
+
+/// Whether the measured depth shows a surface under a suction cup of
+/// `radius_m` at `camera_from_gripper`: its lip's centre and rings at half
+/// and 0.9 of the radius, projected into the frame, against the depth
+/// measured there (see [`PickParams::surface_tolerance_m`]).
+fn surface_shows(df: &DepthFrame, camera_from_gripper: &Rigid3, radius_m: f64, params: &PickParams) -> bool {
+    let mut probes = vec![(0.0, 0.0)];
+    for (ring, count) in [(0.5, 4), (0.9, 8)] {
+        for k in 0..count {
+            let t = std::f64::consts::TAU * (k as f64 + 0.5 * ring) / count as f64;
+            probes.push((ring * radius_m * t.cos(), ring * radius_m * t.sin()));
+        }
+    }
+    let (mut measured, mut agree) = (0usize, 0usize);
+    for (x, y) in &probes {
+        let q = camera_from_gripper * Point3::new(*x, *y, 0.0);
+        let Some(px) = df.intrinsics.project(&q) else { continue };
+        let (u, v) = (px.x.round(), px.y.round());
+        if u < 0.0 || v < 0.0 || u >= df.width() as f64 || v >= df.height() as f64 {
+            continue;
+        }
+        let z = df.depth_at(v as usize * df.width() as usize + u as usize) as f64;
+        if z <= 0.0 {
+            continue;
+        }
+        measured += 1;
+        // Depth along the optical axis against the probe's own.
+        if (z - q.z).abs() <= params.surface_tolerance_m {
+            agree += 1;
+        }
+    }
+    2 * measured >= probes.len() && agree as f64 >= params.surface_share * measured as f64
 }
 
 /// Per scene point: whether it lies within `tolerance` of the posed model.
@@ -1143,7 +1374,7 @@ mod tests {
         ];
         let models = pick_model(&[top_suction()]);
         let base_from_camera = Rigid3::translation(0.5, 0.0, 0.9) * b.camera_from_bin.inverse();
-        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera };
+        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera, depth: None };
         let gripper = Gripper::default_suction();
         for strategy in [PickStrategy::BestScore, PickStrategy::HighestPart, PickStrategy::HighestGrasp] {
             let params = PickParams { strategy, ..PickParams::default() };
@@ -1223,7 +1454,7 @@ mod tests {
         let cloud = scene_cloud(&b, &[against]);
         let candidates = [PoseCandidate { model_id: 1, camera_from_model: against, score: 0.8 }];
         let base_from_camera = b.camera_from_bin.inverse();
-        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera };
+        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera, depth: None };
         let (across_x, across_y) = jaw_grasps();
         let params = PickParams::default();
 
@@ -1242,7 +1473,7 @@ mod tests {
         // the fingertips stop at the block's mid-plane, 1 cm above the floor.
         let middle = lying(&b, 0.0, 0.0, 0.01, 0.0);
         let cloud = scene_cloud(&b, &[middle]);
-        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera };
+        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera, depth: None };
         let candidates = [PoseCandidate { model_id: 1, camera_from_model: middle, score: 0.8 }];
         let c = choose_grasp(&candidates, &both, &jaw(), &scene, &params).expect("free");
         assert_eq!(c.grasp_name, "across-x");
@@ -1268,7 +1499,7 @@ mod tests {
         ];
         let models = pick_model(&[top_suction()]);
         let base_from_camera = b.camera_from_bin.inverse();
-        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera };
+        let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera, depth: None };
         let e = choose_grasp(&candidates, &models, &Gripper::default_suction(), &scene, &PickParams::default())
             .expect_err("nothing pickable");
         assert_eq!(
@@ -1370,6 +1601,103 @@ mod tests {
         }
     }
 
+    /// A closed cylinder along x (radius, length; `segments` facets).
+    fn closed_cylinder(radius: f64, length: f64, segments: u32) -> TriMesh {
+        let mut v = vec![Point3::new(-length / 2.0, 0.0, 0.0), Point3::new(length / 2.0, 0.0, 0.0)];
+        for k in 0..segments {
+            let t = std::f64::consts::TAU * k as f64 / segments as f64;
+            v.push(Point3::new(-length / 2.0, radius * t.cos(), radius * t.sin()));
+            v.push(Point3::new(length / 2.0, radius * t.cos(), radius * t.sin()));
+        }
+        let mut tris = Vec::new();
+        for k in 0..segments {
+            let (a0, a1) = (2 + 2 * k, 3 + 2 * k);
+            let (b0, b1) = (2 + 2 * ((k + 1) % segments), 3 + 2 * ((k + 1) % segments));
+            tris.extend([[a0, b0, b1], [a0, b1, a1], [0, b0, a0], [1, a1, b1]]);
+        }
+        TriMesh::try_new(v, tris).expect("a valid cylinder").oriented_outward()
+    }
+
+    #[test]
+    fn suction_grasps_seal_on_a_tube_within_the_cup_compliance() {
+        // R = 15 mm under a 5 mm cup: 0.83 mm of sag under the lip.
+        let (pts, normals) = samples(&closed_cylinder(0.015, 0.08, 96), 20_000);
+        let cup = Gripper::try_suction("suction", 0.005, 0.1).expect("a valid cup");
+        let side = |g: &Grasp| g.approach_in_model().x.abs() < 0.05;
+        let grasps = default_suction_grasps(&pts, &normals, &cup, &AutoGraspParams::default());
+        let on_side: Vec<&Grasp> = grasps.iter().filter(|g| side(g)).collect();
+        assert!(on_side.len() >= 8, "{} side grasps of {}", on_side.len(), grasps.len());
+        for g in &on_side {
+            // On the surface, approaching towards the axis.
+            let p = g.model_from_grasp.translation.vector;
+            let r = p.y.hypot(p.z);
+            assert!((r - 0.015).abs() < 1e-3, "{} at radius {r}", g.name);
+            let a = g.approach_in_model();
+            assert!((a + Vector3::new(0.0, p.y, p.z) / r).norm() < 0.1, "{} approaches {a:?}", g.name);
+        }
+        // Around the whole tube: a side grasp for every way it can lie.
+        let expanded = expand_over_symmetries(&grasps, &Symmetries::default(), 1);
+        assert!(orientation_coverage(&expanded, 45f64.to_radians(), 500) > 0.99);
+        // A stiff lip (0.3 mm) seals on the end caps only.
+        let stiff = AutoGraspParams { seal_tolerance_m: 0.0003, ..AutoGraspParams::default() };
+        let grasps = default_suction_grasps(&pts, &normals, &cup, &stiff);
+        assert!(!grasps.is_empty() && grasps.iter().all(|g| g.approach_in_model().x.abs() > 0.999), "{grasps:?}");
+    }
+
+    #[test]
+    fn no_suction_grasp_over_a_slot() {
+        // Two 30 × 60 mm plates with a 3 mm slot between them.
+        let a = TriMesh::cuboid(Point3::new(-0.0315, -0.03, -0.002), Point3::new(-0.0015, 0.03, 0.002));
+        let b = TriMesh::cuboid(Point3::new(0.0015, -0.03, -0.002), Point3::new(0.0315, 0.03, 0.002));
+        let (pts, normals) = samples(&a.merged(&b), 30_000);
+        let cup = Gripper::try_suction("suction", 0.006, 0.1).expect("a valid cup");
+        let grasps = default_suction_grasps(&pts, &normals, &cup, &AutoGraspParams::default());
+        assert!(grasps.len() >= 4, "{grasps:?}");
+        for g in &grasps {
+            let p = g.model_from_grasp.translation.vector;
+            assert!(p.x.abs() >= 0.0015 + 0.006 - 1e-3, "{} leaks over the slot at {p:?}", g.name);
+        }
+    }
+
+    #[test]
+    fn orientation_coverage_counts_the_cap_within_the_tilt() {
+        let down = |v: Vector3<f64>| {
+            Grasp::from_approach("g", "suction", Point3::origin(), v, None, 1, None).expect("a valid grasp")
+        };
+        let cap = (1.0 - 45f64.to_radians().cos()) / 2.0;
+        let one = orientation_coverage(&[down(Vector3::z())], 45f64.to_radians(), 2000);
+        assert!((one - cap).abs() < 0.005, "{one} vs {cap}");
+        let two = orientation_coverage(&[down(Vector3::z()), down(-Vector3::z())], 45f64.to_radians(), 2000);
+        assert!((two - 2.0 * cap).abs() < 0.01, "{two}");
+        assert_eq!(orientation_coverage(&[], 1.0, 100), 0.0);
+    }
+
+    #[test]
+    fn a_suction_grasp_needs_its_surface_in_the_measured_depth() {
+        use crate::geometry::camera::Intrinsics;
+        // A face 0.5 m under the camera, with a 10 mm wide gap at x ∈ [20, 30] mm
+        // showing the floor 0.6 m down.
+        let k = Intrinsics { width: 320, height: 240, fx: 600.0, fy: 600.0, cx: 160.0, cy: 120.0 };
+        let z: Vec<f32> = (0..320 * 240)
+            .map(|i| {
+                let x = ((i % 320) as f64 - 160.0) / 600.0 * 0.5;
+                if (0.02..0.03).contains(&x) { 0.6 } else { 0.5 }
+            })
+            .collect();
+        let df = DepthFrame::try_new(k, z).expect("depth");
+        let params = PickParams::default();
+        // The cup approaches along the optical axis (gripper +z = camera +z).
+        let at = |x: f64, z: f64| Rigid3::from_parts(Translation3::new(x, 0.0, z), UnitQuaternion::identity());
+        assert!(surface_shows(&df, &at(0.0, 0.5), 0.005, &params));
+        assert!(surface_shows(&df, &at(0.0, 0.502), 0.005, &params), "within the tolerance");
+        assert!(!surface_shows(&df, &at(0.0, 0.495), 0.005, &params), "5 mm above the surface");
+        assert!(!surface_shows(&df, &at(0.025, 0.5), 0.005, &params), "over the gap");
+        let mut corner = vec![0.0; 320 * 240];
+        corner[0] = 0.5;
+        let missing = DepthFrame::try_new(k, corner).expect("depth");
+        assert!(!surface_shows(&missing, &at(0.0, 0.5), 0.005, &params), "nothing measured");
+    }
+
     #[test]
     fn invalid_grippers_and_grasps_are_named() {
         assert!(matches!(Gripper::try_suction("s", 0.0, 0.1), Err(GraspError::BadDimension { what: "radius", .. })));
@@ -1420,7 +1748,7 @@ mod tests {
                 .collect();
             let models = pick_model(&[top_suction()]);
             let base_from_camera = Rigid3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_scaled_axis(Vector3::from(w)));
-            let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera };
+            let scene = PickScene { points_in_camera: &cloud, bin: &b, base_from_camera: &base_from_camera, depth: None };
             let c = choose_grasp(&candidates, &models, &Gripper::default_suction(), &scene, &PickParams::default()).expect("pick");
             prop_assert_eq!(c.candidate, 0);
             let grasp = &models[&1].grasps()[c.grasp];

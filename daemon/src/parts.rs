@@ -11,6 +11,7 @@ use nalgebra::{Point3, Vector3};
 use zerobp_cad::grasps::{DEFAULT_CONTINUOUS_STEPS, GraspFile, read_grasp_file};
 use zerobp_cad::load::{Units, load_mesh};
 use zerobp_cad::store::{ModelBody, PrepareParams, prepare_body};
+use zerobp_core::geometry::symmetry::Symmetries;
 use zerobp_core::grasp::{ApproachLimits, AutoGraspParams, Grasp, Gripper};
 use zerobp_learned::PacGraphs;
 use zerobp_pipeline::pick::{AUTO_CUP_LENGTH_M, AUTO_CUP_RADII_M, auto_suction};
@@ -109,6 +110,7 @@ pub fn resolve_grasps(
     gripper: &str,
     points: &[Point3<f64>],
     normals: &[Vector3<f64>],
+    symmetries: &Symmetries,
     own_cup: &OwnCup,
     approach: ApproachLimits,
 ) -> Result<PartGrasps> {
@@ -134,12 +136,27 @@ pub fn resolve_grasps(
             bail!("{} has no grasp for gripper '{gripper}'", path.display());
         }
     }
-    let (cup, grasps) = auto_suction(points, normals, &own_cup.radii_m, own_cup.length_m, &AutoGraspParams::default())
-        .context("suction cup")?;
+    let approach = file.map(|(f, _)| f.approach).unwrap_or(approach);
+    let auto = auto_suction(
+        points,
+        normals,
+        symmetries,
+        &own_cup.radii_m,
+        own_cup.length_m,
+        approach.max_tilt_rad,
+        &AutoGraspParams::default(),
+    )
+    .context("suction cup")?;
+    let trials: Vec<String> = auto
+        .trials
+        .iter()
+        .map(|t| format!("{:.1} mm: {} grasps, {:.0} %", t.radius_m * 1e3, t.grasps, t.coverage * 100.0))
+        .collect();
+    tracing::debug!(cups = %trials.join("; "), "automatic suction cup sizes (grasps, orientations covered)");
     Ok(PartGrasps {
-        gripper: cup,
-        grasps,
-        approach: file.map(|(f, _)| f.approach).unwrap_or(approach),
+        gripper: auto.gripper,
+        grasps: auto.grasps,
+        approach,
         continuous_steps: DEFAULT_CONTINUOUS_STEPS,
         from: "automatic suction grasps".into(),
     })

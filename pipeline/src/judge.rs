@@ -20,9 +20,13 @@ use zerobp_core::metrics::ObjectModel;
 pub struct Judge<'a> {
     /// The part's evaluation model (ADD or ADD-S by its symmetry).
     pub model: &'a ObjectModel,
-    /// Surface samples of the part (model frame), sparse: the true parts'
-    /// obstacles and the contact test.
+    /// Surface samples of the part (model frame), sparse: the true parts
+    /// as obstacles.
     pub surface: &'a [Point3<f64>],
+    /// Dense surface samples (model frame) for the contact test: spaced
+    /// well below `contact_m`, so a gripper centre on the surface of a
+    /// large part is never judged off it for want of samples.
+    pub contact_surface: &'a [Point3<f64>],
     /// Correct pose: error below this fraction of the diameter.
     pub threshold: f64,
     /// The gripper's centre must be this close to the true surface.
@@ -81,7 +85,7 @@ pub fn judge_pick(
         .min_by(|a, b| a.1.total_cmp(&b.1));
     let Some((k, _)) = target else { return Verdict { target: None, in_contact: false, rejected: None } };
     let tcp = Point3::from(camera_from_gripper.translation.vector);
-    let in_contact = judge.surface.iter().any(|p| (truths[k] * p - tcp).norm() < judge.contact_m);
+    let in_contact = judge.contact_surface.iter().any(|p| (truths[k] * p - tcp).norm() < judge.contact_m);
     let obstacles: Vec<Point3<f64>> = truths
         .iter()
         .enumerate()
@@ -89,7 +93,8 @@ pub fn judge_pick(
         .flat_map(|(_, t)| judge.surface.iter().map(move |p| t * p))
         .chain(truth.other_parts.iter().copied())
         .collect();
-    let scene = PickScene { points_in_camera: &obstacles, bin, base_from_camera };
+    // Against the truth: no measured depth to consult.
+    let scene = PickScene { points_in_camera: &obstacles, bin, base_from_camera, depth: None };
     let rejected =
         check_grasp_pose(camera_from_gripper, opening_m, gripper, approach, &obstacles, &scene, judge.params).err();
     Verdict { target, in_contact, rejected }

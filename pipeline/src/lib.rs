@@ -21,16 +21,20 @@
 //! | [`frame`] | bin localisation and segmentation of one frame |
 //! | [`passes`] | the two registration passes, near-symmetric twins, verification |
 //! | [`pick`] | one frame to one pick: candidates → grasp in the base frame, or NoPick |
+//! | [`first`] | the pick-first cycle: segments by pickability, stop at the rank bound |
 //! | [`judge`] | the simulator's judge of a pick against the true parts (closed loop) |
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
 
+pub mod first;
 pub mod frame;
 pub mod judge;
 pub mod params;
 pub mod part;
 pub mod passes;
 pub mod pick;
+#[cfg(test)]
+mod testkit;
 
 pub use frame::{min_segment_pixels, segment_frame};
 pub use params::PipelineParams;

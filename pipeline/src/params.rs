@@ -30,6 +30,7 @@ pub struct PipelineParams {
     pub twins: Twins,
     /// Verification and duplicate suppression.
     pub verify: Verify,
+    pub pick_first: crate::first::PickFirst,
 }
 
 /// How many registrations a frame gets.

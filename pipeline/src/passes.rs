@@ -146,7 +146,13 @@ pub fn par_map<T: Sync, R: Send>(
 
 /// The pixels of `pixels` whose points lie on the model surface posed at
 /// `camera_from_model` (within `tol_m` of a fine model point).
-fn explained(df: &DepthFrame, pixels: &[u32], tree: &KdTree3, camera_from_model: &Rigid3, tol_m: f64) -> Vec<bool> {
+pub(crate) fn explained(
+    df: &DepthFrame,
+    pixels: &[u32],
+    tree: &KdTree3,
+    camera_from_model: &Rigid3,
+    tol_m: f64,
+) -> Vec<bool> {
     let inv = camera_from_model.inverse();
     pixels.iter().map(|&i| df.point_at(i as usize).is_some_and(|p| tree.has_within(&(inv * p), tol_m))).collect()
 }
@@ -354,13 +360,10 @@ pub fn register_segments(
 #[cfg(test)]
 mod tests {
     use nalgebra::{Translation3, UnitQuaternion};
-    use zerobp_core::geometry::camera::Intrinsics;
     use zerobp_core::geometry::mesh::TriMesh;
-    use zerobp_core::geometry::symmetry::{SymmetryParams, detect_symmetries};
-    use zerobp_core::registration::pac::{DescriptorBlock, Registrar, RegistrationError};
 
     use super::*;
-    use crate::part::PreparedPart;
+    use crate::testkit::{Oracle, model_of, render};
 
     fn mm(x: f64, y: f64, z: f64) -> Point3<f64> {
         Point3::new(x / 1000.0, y / 1000.0, z / 1000.0)
@@ -378,47 +381,6 @@ mod tests {
         TriMesh::cuboid(mm(0.0, 0.0, 0.0), mm(80.0, 40.0, 6.0))
             .merged(&TriMesh::cuboid(mm(0.0, 0.0, 0.0), mm(6.0, 40.0, 50.0)))
             .merged(&TriMesh::cuboid(mm(50.0, 10.0, 6.0), mm(65.0, 20.0, 20.0)))
-    }
-
-    fn model_of(mesh: &TriMesh) -> PartModel {
-        let s = mesh.sample_surface(20_000, 7);
-        let symmetries = detect_symmetries(mesh, &SymmetryParams::default());
-        let no_blocks: [DescriptorBlock; 0] = [];
-        let view = PreparedPart {
-            samples: &s.points,
-            normals: &s.normals,
-            diameter_m: mesh.diameter(),
-            symmetries: &symmetries,
-            mesh: Some(mesh),
-            descriptors: &no_blocks,
-        };
-        PartModel::new(&view, &PipelineParams::default(), "test part").expect("model")
-    }
-
-    /// A noise-free depth frame of `parts` (mesh, camera_from_model) by
-    /// splatting dense surface samples into a z-buffer, and each pixel's
-    /// part (index + 1; 0 = background).
-    fn render(parts: &[(&TriMesh, Rigid3)]) -> (DepthFrame, Vec<u8>) {
-        let (w, h) = (320u32, 240u32);
-        let k = Intrinsics { width: w, height: h, fx: 600.0, fy: 600.0, cx: 160.0, cy: 120.0 };
-        let mut z = vec![0f32; (w * h) as usize];
-        let mut owner = vec![0u8; (w * h) as usize];
-        for (n, (mesh, pose)) in parts.iter().enumerate() {
-            for p in mesh.sample_surface(400_000, 3).points {
-                let pc = pose * p;
-                let Some(px) = k.project(&pc) else { continue };
-                let (u, v) = (px.x.round(), px.y.round());
-                if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
-                    continue;
-                }
-                let i = v as usize * w as usize + u as usize;
-                if z[i] == 0.0 || (pc.z as f32) < z[i] {
-                    z[i] = pc.z as f32;
-                    owner[i] = n as u8 + 1;
-                }
-            }
-        }
-        (DepthFrame::try_new(k, z).expect("valid depth"), owner)
     }
 
     fn close(a: &Rigid3, b: &Rigid3, deg: f64, mm: f64) -> bool {
@@ -468,45 +430,6 @@ mod tests {
         let mut segs: Vec<Segment> = [big, of(2), small].into_iter().map(|px| Segment::from_pixels(&df, px)).collect();
         segs.sort_by_key(|s| std::cmp::Reverse(s.pixels.len()));
         (df, segs, model_of(&mesh), truths, views)
-    }
-
-    /// A backend that knows the truth: the pose of the part nearest to the
-    /// instance, with the instance's share of that part's view as its
-    /// inlier fraction — so the passes' logic is tested apart from any
-    /// descriptor's accuracy.
-    #[derive(Debug)]
-    struct Oracle {
-        truths: Vec<Rigid3>,
-        centroid_in_model: Point3<f64>,
-        full_view: Vec<usize>,
-    }
-
-    impl Registrar for Oracle {
-        fn name(&self) -> &str {
-            "oracle"
-        }
-        fn register(
-            &self,
-            pts: &[Point3<f64>],
-        ) -> Result<zerobp_core::registration::pac::PacResult, RegistrationError> {
-            let c = pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / pts.len().max(1) as f64;
-            let (k, pose) = self
-                .truths
-                .iter()
-                .enumerate()
-                .min_by(|a, b| {
-                    let d = |t: &Rigid3| ((t * self.centroid_in_model).coords - c).norm();
-                    d(a.1).total_cmp(&d(b.1))
-                })
-                .ok_or("no truth")?;
-            let share = (pts.len() as f64 / self.full_view[k] as f64).min(1.0);
-            Ok(zerobp_core::registration::pac::PacResult {
-                camera_from_model: *pose,
-                inliers: pts.len(),
-                inlier_fraction: share,
-                icp: None,
-            })
-        }
     }
 
     #[test]

@@ -7,13 +7,15 @@ use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::bin::{BinDetection, BinPrior};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::geometry::cloud::voxel_subsample;
+use zerobp_core::geometry::symmetry::Symmetries;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{
-    AutoGraspParams, Grasp, GraspHurdle, Gripper, PickChoice, PickModel, PickParams, PickScene, PoseCandidate,
-    choose_grasp, default_suction_grasps,
+    AutoGraspParams, Grasp, GraspHurdle, GraspSurface, Gripper, PickChoice, PickModel, PickParams, PickScene,
+    PoseCandidate, choose_grasp, expand_over_symmetries, orientation_coverage,
 };
 use zerobp_protocol::NoPickReason;
 
+use crate::first::pick_first;
 use crate::frame::segment_frame;
 use crate::params::PipelineParams;
 use crate::part::PartModel;
@@ -23,36 +25,74 @@ use crate::passes::{Candidate, register_segments};
 pub const AUTO_CUP_RADII_M: [f64; 5] = [0.010, 0.0075, 0.006, 0.005, 0.004];
 /// The length of zerobp's own suction cup.
 pub const AUTO_CUP_LENGTH_M: f64 = 0.1;
-/// A cup size is taken once it finds this many flat patches.
-pub const AUTO_CUP_ENOUGH: usize = 3;
+/// A larger cup (it holds better) is preferred while it covers part
+/// orientations within this fraction of the best cup's coverage.
+pub const AUTO_CUP_COVERAGE_SLACK: f64 = 0.02;
+/// Directions over which [`orientation_coverage`] is counted.
+const COVERAGE_DIRECTIONS: usize = 500;
 
-/// Automatic suction grasps on the flat patches of a part's surface.
+/// One cup size tried by [`auto_suction`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CupTrial {
+    pub radius_m: f64,
+    pub grasps: usize,
+    /// [`orientation_coverage`] of its grasps, expanded over the symmetries.
+    pub coverage: f64,
+}
+
+/// The automatic suction gripper of a part, its grasps, and what each cup
+/// size would have covered.
+#[derive(Debug, Clone)]
+pub struct AutoSuction {
+    pub gripper: Gripper,
+    pub grasps: Vec<Grasp>,
+    pub trials: Vec<CupTrial>,
+}
+
+/// Automatic suction grasps where zerobp's own cup (`length_m` long) seals
+/// on the part's surface, with the cup size chosen for the part.
 ///
-/// zerobp's own cup (`length_m` long) at the largest of `radii_m` (the standard ones: [`AUTO_CUP_RADII_M`]) that
-/// finds at least [`AUTO_CUP_ENOUGH`] patches, or the radius that finds
-/// most. The daemon and the grasp benchmark both choose this way.
+/// A part lies in the bin on any side, so the size is chosen by how many
+/// orientations it can pick at all: each of `radii_m` (the standard ones:
+/// [`AUTO_CUP_RADII_M`]) is tried, and the largest cup whose
+/// [`orientation_coverage`] (grasps expanded over `symmetries`, within
+/// `max_tilt_rad` of straight down) is within [`AUTO_CUP_COVERAGE_SLACK`]
+/// of the best is taken — a bigger cup holds better, but not at the price
+/// of leaving a side of the part without a grasp. The daemon and the grasp
+/// benchmark both choose this way.
 pub fn auto_suction(
     points: &[Point3<f64>],
     normals: &[Vector3<f64>],
+    symmetries: &Symmetries,
     radii_m: &[f64],
     length_m: f64,
+    max_tilt_rad: f64,
     params: &AutoGraspParams,
-) -> Result<(Gripper, Vec<Grasp>), zerobp_core::grasp::GraspError> {
-    let candidates: Vec<Gripper> =
-        radii_m.iter().map(|&r| Gripper::try_suction("suction", r, length_m)).collect::<Result<_, _>>()?;
-    let mut best: Option<(Gripper, Vec<Grasp>)> = None;
-    for g in candidates {
-        let found = default_suction_grasps(points, normals, &g, params);
-        let enough = found.len() >= AUTO_CUP_ENOUGH;
-        if best.as_ref().is_none_or(|(_, b)| found.len() > b.len()) {
-            best = Some((g, found));
-        }
-        if enough {
-            break;
-        }
+) -> Result<AutoSuction, zerobp_core::grasp::GraspError> {
+    let surface = GraspSurface::new(points, normals, params.seeds);
+    let mut tried: Vec<(Gripper, Vec<Grasp>, CupTrial)> = Vec::new();
+    for &r in radii_m {
+        let gripper = Gripper::try_suction("suction", r, length_m)?;
+        let grasps = surface.suction_grasps(&gripper, params);
+        let expanded = expand_over_symmetries(&grasps, symmetries, DEFAULT_COVERAGE_STEPS);
+        let coverage = orientation_coverage(&expanded, max_tilt_rad, COVERAGE_DIRECTIONS);
+        let trial = CupTrial { radius_m: r, grasps: grasps.len(), coverage };
+        tried.push((gripper, grasps, trial));
     }
-    Ok(best.unwrap_or_else(|| (Gripper::default_suction(), Vec::new())))
+    let trials: Vec<CupTrial> = tried.iter().map(|t| t.2.clone()).collect();
+    let best = trials.iter().map(|t| t.coverage).fold(0.0, f64::max);
+    let chosen = tried
+        .into_iter()
+        .filter(|t| !t.1.is_empty() && t.2.coverage >= best - AUTO_CUP_COVERAGE_SLACK)
+        .max_by(|a, b| a.2.radius_m.total_cmp(&b.2.radius_m).then(a.1.len().cmp(&b.1.len())));
+    Ok(match chosen {
+        Some((gripper, grasps, _)) => AutoSuction { gripper, grasps, trials },
+        None => AutoSuction { gripper: Gripper::default_suction(), grasps: Vec::new(), trials },
+    })
 }
+
+/// Steps per continuous symmetry axis when counting coverage.
+const DEFAULT_COVERAGE_STEPS: usize = 12;
 
 /// A part ready for a cycle: its registration model, grasps and gripper.
 #[derive(Debug)]
@@ -96,6 +136,11 @@ pub struct FramePick {
     pub candidates: Vec<Candidate>,
     /// Candidates before the score threshold.
     pub found: usize,
+    /// Registrations that returned a pose.
+    pub registrations: usize,
+    /// Pick-first: the cycle answered on the rank bound with segments
+    /// still waiting (they could not have given a better grasp).
+    pub stopped_on_bound: bool,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
 }
@@ -138,6 +183,8 @@ pub fn pick_in_frame(
         segments,
         candidates: Vec::new(),
         found: 0,
+        registrations: 0,
+        stopped_on_bound: false,
         outcome: Err(NoPick { reason, hurdle: None, text }),
     };
     let (det, segs) = match segment_frame(df, prior, Some(model.diameter_m), params) {
@@ -149,22 +196,46 @@ pub fn pick_in_frame(
         let text = format!("no part-sized regions among {} bin pixels", det.roi_pixels);
         return no(NoPickReason::NoParts, text, Some(det), 0);
     }
-    let mut cands = register_segments(df, &segs, model, params, should_stop).candidates;
-    on_stage(Stage::Registered);
-    let found = cands.len();
-    cands.retain(|c| c.score >= pick.min_score);
     // The obstacles: every bin pixel's point, thinned to 3 mm voxels.
     let roi_points: Vec<_> =
         det.roi.iter().enumerate().filter(|(_, r)| **r).filter_map(|(i, _)| df.point_at(i)).collect();
     let scene_points = voxel_subsample(&roi_points, 0.003).map(|v| v.points).unwrap_or(roi_points);
-    let candidates: Vec<PoseCandidate> = cands
-        .iter()
-        .map(|c| PoseCandidate { model_id: 0, camera_from_model: c.camera_from_model, score: c.score })
-        .collect();
-    let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera };
-    let choice = choose_grasp(&candidates, &part.pick, &part.gripper, &scene, &pick.params);
+    let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
+    let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
+        let r = pick_first(df, &segs, &det.bin, &scene, part, params, pick, should_stop);
+        on_stage(Stage::Registered);
+        let found = r.candidates.len();
+        let chosen = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate]);
+        let mut cands = r.candidates;
+        cands.retain(|c| c.score >= pick.min_score);
+        // The pick's index into the candidates above the threshold (the
+        // chosen one is among them: only those were grasp-checked).
+        let choice = r.choice.map(|mut c| {
+            c.candidate = cands.iter().position(|k| Some(*k) == chosen).unwrap_or(0);
+            c
+        });
+        (cands, found, r.registrations, r.stopped_on_bound, choice)
+    } else {
+        let reg = register_segments(df, &segs, model, params, should_stop);
+        on_stage(Stage::Registered);
+        let found = reg.candidates.len();
+        let mut cands = reg.candidates;
+        cands.retain(|c| c.score >= pick.min_score);
+        let candidates: Vec<PoseCandidate> = cands
+            .iter()
+            .map(|c| PoseCandidate { model_id: 0, camera_from_model: c.camera_from_model, score: c.score })
+            .collect();
+        let choice = choose_grasp(&candidates, &part.pick, &part.gripper, &scene, &pick.params);
+        (cands, found, reg.registrations, false, choice)
+    };
     on_stage(Stage::GraspChosen);
-    tracing::debug!(segments = segs.len(), candidates = cands.len(), scene_points = scene_points.len(), "frame");
+    tracing::debug!(
+        segments = segs.len(),
+        candidates = cands.len(),
+        registrations,
+        scene_points = scene_points.len(),
+        "frame"
+    );
     let outcome = match choice {
         Ok(c) => Ok(c),
         Err(np) if np.reason == GraspHurdle::NoCandidates => Err(NoPick {
@@ -178,5 +249,13 @@ pub fn pick_in_frame(
         }),
         Err(np) => Err(NoPick { reason: NoPickReason::NoGrasp, hurdle: Some(np.reason), text: np.to_string() }),
     };
-    FramePick { detection: Some(det), segments: segs.len(), candidates: cands, found, outcome }
+    FramePick {
+        detection: Some(det),
+        segments: segs.len(),
+        candidates: cands,
+        found,
+        registrations,
+        stopped_on_bound,
+        outcome,
+    }
 }

@@ -91,19 +91,25 @@ impl KdTree3 {
 
     /// All points within `radius` (inclusive), nearest first.
     pub fn within(&self, query: &Point3<f64>, radius: f64) -> Vec<Neighbour> {
+        let mut out = self.within_unordered(query, radius);
+        sort_neighbours(&mut out);
+        out
+    }
+
+    /// The points within `radius` of `query` in the tree's own order (the
+    /// same for the same tree and query), for callers that do not need
+    /// them by distance: it skips [`Self::within`]'s sort.
+    pub fn within_unordered(&self, query: &Point3<f64>, radius: f64) -> Vec<Neighbour> {
         let Some(tree) = self.tree.as_ref() else {
             return Vec::new();
         };
-        let mut out: Vec<Neighbour> = tree
-            .query(&[query.x, query.y, query.z])
+        tree.query(&[query.x, query.y, query.z])
             .within::<SquaredEuclidean<f64>>(radius * radius)
             .unsorted()
             .execute()
             .into_iter()
             .map(|r| Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
-            .collect();
-        sort_neighbours(&mut out);
-        out
+            .collect()
     }
 }
 

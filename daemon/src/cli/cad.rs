@@ -19,6 +19,10 @@ pub enum CadCommand {
     Info(InfoArgs),
     /// List the models in the store and whether each is usable.
     List(ListArgs),
+    /// A part's grasps as the daemon resolves them (grasp file or automatic
+    /// suction grasps), the orientations they cover and, with --out, a
+    /// picture of the part from the six axis views with the grasps drawn.
+    Grasps(GraspsArgs),
     /// Install (or update) a part for a PLC part id in the field: validate,
     /// prepare, verify, then switch atomically; a running daemon takes it
     /// within a second, without a restart.
@@ -132,6 +136,32 @@ pub struct InfoArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct GraspsArgs {
+    /// Mesh file (STL, PLY, OBJ; its grasp file is PART.grasps.toml beside
+    /// it), model name in the store or artifact path (.zbpm).
+    part: String,
+    /// The gripper whose grasps to show: a [[gripper]] of the grasp file, or
+    /// "suction" (the daemon's default pick.gripper).
+    #[arg(long, default_value = "suction")]
+    gripper: String,
+    /// Draw the part from the six axis views with its grasps into this PNG.
+    #[arg(long, value_name = "PNG")]
+    out: Option<PathBuf>,
+    /// Unit of a mesh file given directly.
+    #[arg(long, default_value = "mm")]
+    units: Units,
+    /// Largest tilt of the approach from straight down (degrees), for a part
+    /// without a grasp file (a grasp file's [approach] wins) [default: 45].
+    #[arg(long)]
+    max_tilt_deg: Option<f64>,
+    #[command(flatten)]
+    store: StoreArg,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 pub struct ListArgs {
     #[command(flatten)]
     store: StoreArg,
@@ -144,6 +174,7 @@ pub fn run(cmd: CadCommand) -> Result<()> {
         CadCommand::Prepare(a) => prepare(a),
         CadCommand::Info(a) => info(a),
         CadCommand::List(a) => list(a),
+        CadCommand::Grasps(a) => grasps(a),
         CadCommand::Install(a) => install(a),
         CadCommand::Installed(a) => installed(a),
         CadCommand::Sign(a) => {
@@ -526,6 +557,305 @@ impl Summary {
             s += &format!("cached    {d}\n");
         }
         s += &format!("artifact  {} ({} KiB)\n\n", self.artifact.display(), self.artifact_bytes / 1024);
+        s
+    }
+}
+
+/// A part for `cad grasps`: its mesh, surface samples and symmetries, and
+/// where the daemon looks for its grasp file.
+struct GraspPart {
+    name: String,
+    mesh: zerobp_core::geometry::mesh::TriMesh,
+    body: zerobp_cad::store::ModelBody,
+    grasp_files: Vec<PathBuf>,
+}
+
+/// `part` as a mesh file (prepared on the fly, not stored), an artifact
+/// path or a model of the store.
+fn grasp_part(a: &GraspsArgs) -> Result<GraspPart> {
+    use zerobp_cad::grasps::grasp_file_path;
+    let path = Path::new(&a.part);
+    let from_store = |store: &ModelStore, name: &str| -> Result<GraspPart> {
+        let prepared = store.load(name, None)?;
+        let source = prepared.model.header.source_path.clone();
+        let body = prepared.model.body;
+        let mesh = body.mesh().with_context(|| format!("the mesh of model '{name}'"))?;
+        // As the daemon: beside the artifact, then beside the CAD file.
+        let grasp_files = vec![grasp_file_path(&store.path_of(name)), grasp_file_path(&source)];
+        Ok(GraspPart { name: name.to_string(), mesh, body, grasp_files })
+    };
+    if path.extension().and_then(|e| e.to_str()) == Some(EXTENSION) {
+        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let name = path.file_stem().and_then(|s| s.to_str()).context("artifact path has no file name")?;
+        return from_store(&ModelStore::open(dir)?, name);
+    }
+    if path.is_file() {
+        let mesh = zerobp_cad::load::load_mesh(path, a.units)
+            .with_context(|| format!("cannot load the mesh {}", path.display()))?
+            .mesh;
+        let body = zerobp_cad::store::prepare_body(&mesh, &PrepareParams::default())
+            .with_context(|| format!("preparing {}", path.display()))?;
+        let name = zerobp_cad::store::default_name(path);
+        return Ok(GraspPart { name, mesh, body, grasp_files: vec![grasp_file_path(path)] });
+    }
+    let mesh_like = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| ["stl", "ply", "obj"].contains(&e.to_ascii_lowercase().as_str()));
+    if mesh_like || path.components().count() > 1 {
+        bail!("{}: no such file", path.display());
+    }
+    from_store(&open_store(&a.store)?, &a.part)
+}
+
+/// What `cad grasps` reports (millimetres, degrees).
+#[derive(Debug, Serialize)]
+struct GraspsReport {
+    part: String,
+    diameter_mm: f64,
+    symmetry: String,
+    /// The grasp file's path, or "automatic suction grasps".
+    from: String,
+    gripper: GripperReport,
+    approach: ApproachReport,
+    continuous_steps: usize,
+    grasps: Vec<GraspRow>,
+    /// The grasps with their copies over the part's symmetries.
+    expanded_grasps: usize,
+    /// The fraction of part orientations with a grasp within the tilt limit
+    /// of straight down.
+    orientation_coverage: f64,
+    picture: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct GripperReport {
+    name: String,
+    /// "suction" or "parallel-jaw".
+    kind: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    radius_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    length_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    max_opening_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    finger_mm: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    palm_mm: Option<[f64; 3]>,
+}
+
+#[derive(Debug, Serialize)]
+struct ApproachReport {
+    max_tilt_deg: f64,
+    wall_clearance_mm: f64,
+    approach_distance_mm: f64,
+    /// "grasp file" or "--max-tilt-deg".
+    set_by: &'static str,
+}
+
+#[derive(Debug, Serialize)]
+struct GraspRow {
+    /// 1, 2, … as drawn in the picture.
+    number: usize,
+    name: String,
+    priority: u32,
+    /// The tool centre point in the model frame.
+    tcp_mm: [f64; 3],
+    /// The direction the gripper moves in (unit vector, model frame).
+    approach: [f64; 3],
+    /// The gripper's x (the jaws' closing axis), model frame.
+    closing: [f64; 3],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    cup_radius_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    opening_mm: Option<f64>,
+}
+
+fn grasps(a: GraspsArgs) -> Result<()> {
+    use zerobp_core::grasp::{ApproachLimits, GripperShape, expand_over_symmetries, orientation_coverage};
+    let max_tilt_deg = a.max_tilt_deg.unwrap_or(ApproachLimits::default().max_tilt_rad.to_degrees());
+    if !(max_tilt_deg.is_finite() && max_tilt_deg > 0.0 && max_tilt_deg <= 180.0) {
+        bail!("--max-tilt-deg must be in (0, 180], got {max_tilt_deg}");
+    }
+    let part = grasp_part(&a)?;
+    let file = crate::parts::find_grasp_file(&part.grasp_files)?;
+    let g = crate::parts::resolve_grasps(
+        file.as_ref(),
+        &a.gripper,
+        &part.body.samples.points,
+        &part.body.samples.normals,
+        &part.body.symmetries,
+        &crate::parts::OwnCup::default(),
+        ApproachLimits { max_tilt_rad: max_tilt_deg.to_radians(), ..ApproachLimits::default() },
+    )
+    .with_context(|| format!("grasps of {} for gripper '{}'", part.name, a.gripper))?;
+    if let (Some(deg), Some((_, path))) = (a.max_tilt_deg, &file)
+        && (deg - g.approach.max_tilt_rad.to_degrees()).abs() > 1e-9
+    {
+        tracing::warn!(
+            "--max-tilt-deg {deg} ignored: the grasp file {} sets the approach limits (max tilt {:.1}°)",
+            path.display(),
+            g.approach.max_tilt_rad.to_degrees()
+        );
+    }
+    let expanded = expand_over_symmetries(&g.grasps, &part.body.symmetries, g.continuous_steps);
+    let coverage = orientation_coverage(&expanded, g.approach.max_tilt_rad, 500);
+    let mm = |v: f64| v * 1000.0;
+    let gripper = match g.gripper.shape {
+        GripperShape::Suction { radius_m, length_m } => GripperReport {
+            name: g.gripper.name.clone(),
+            kind: "suction",
+            radius_mm: Some(mm(radius_m)),
+            length_mm: Some(mm(length_m)),
+            max_opening_mm: None,
+            finger_mm: None,
+            palm_mm: None,
+        },
+        GripperShape::ParallelJaw { max_opening_m, finger_m, palm_m } => GripperReport {
+            name: g.gripper.name.clone(),
+            kind: "parallel-jaw",
+            radius_mm: None,
+            length_mm: None,
+            max_opening_mm: Some(mm(max_opening_m)),
+            finger_mm: Some(finger_m.map(mm)),
+            palm_mm: Some(palm_m.map(mm)),
+        },
+    };
+    let rows: Vec<GraspRow> = g
+        .grasps
+        .iter()
+        .enumerate()
+        .map(|(i, x)| {
+            let t = x.model_from_grasp.translation.vector * 1000.0;
+            let d = x.approach_in_model();
+            let c = x.model_from_grasp.rotation * nalgebra::Vector3::x();
+            let (cup_radius_mm, opening_mm) = match g.gripper.shape {
+                GripperShape::Suction { radius_m, .. } => (Some(mm(radius_m)), None),
+                GripperShape::ParallelJaw { max_opening_m, .. } => {
+                    (None, Some(mm(x.opening_m.unwrap_or(max_opening_m).min(max_opening_m))))
+                }
+            };
+            GraspRow {
+                number: i + 1,
+                name: x.name.clone(),
+                priority: x.priority,
+                tcp_mm: [t.x, t.y, t.z],
+                approach: [d.x, d.y, d.z],
+                closing: [c.x, c.y, c.z],
+                cup_radius_mm,
+                opening_mm,
+            }
+        })
+        .collect();
+    if let Some(out) = &a.out {
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create the folder {}", dir.display()))?;
+        }
+        crate::overlay::grasp_views(&part.mesh, &g.gripper, &g.grasps)
+            .save_with_format(out, image::ImageFormat::Png)
+            .with_context(|| format!("cannot write the picture {}", out.display()))?;
+    }
+    let report = GraspsReport {
+        part: part.name,
+        diameter_mm: mm(part.body.diameter_m),
+        symmetry: part.body.symmetries.summary(),
+        from: g.from,
+        gripper,
+        approach: ApproachReport {
+            max_tilt_deg: g.approach.max_tilt_rad.to_degrees(),
+            wall_clearance_mm: mm(g.approach.wall_clearance_m),
+            approach_distance_mm: mm(g.approach.approach_distance_m),
+            set_by: if file.is_some() { "grasp file" } else { "--max-tilt-deg" },
+        },
+        continuous_steps: g.continuous_steps,
+        grasps: rows,
+        expanded_grasps: expanded.len(),
+        orientation_coverage: coverage,
+        picture: a.out.clone(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.text(file.is_none().then(|| part.grasp_files[0].as_path())));
+    }
+    Ok(())
+}
+
+impl GraspsReport {
+    /// The report as text; `missing_file`: where a grasp file would go when
+    /// the part has none.
+    fn text(&self, missing_file: Option<&Path>) -> String {
+        let r = &self.gripper;
+        let shape = match r.kind {
+            "suction" => format!(
+                "suction cup, radius {:.1} mm, length {:.1} mm",
+                r.radius_mm.unwrap_or(f64::NAN),
+                r.length_mm.unwrap_or(f64::NAN)
+            ),
+            _ => {
+                let f = r.finger_mm.unwrap_or([f64::NAN; 3]);
+                format!(
+                    "parallel jaw, opening up to {:.1} mm, fingers {:.1} × {:.1} × {:.1} mm",
+                    r.max_opening_mm.unwrap_or(f64::NAN),
+                    f[0],
+                    f[1],
+                    f[2]
+                )
+            }
+        };
+        let ap = &self.approach;
+        let mut s = format!(
+            "part      {}  (diameter {:.1} mm, symmetry {})\n\
+             grasps    {}\n\
+             gripper   {}: {shape}\n\
+             approach  max tilt {:.1}°, wall clearance {:.1} mm, approach distance {:.1} mm ({})\n",
+            self.part,
+            self.diameter_mm,
+            self.symmetry,
+            self.from,
+            r.name,
+            ap.max_tilt_deg,
+            ap.wall_clearance_mm,
+            ap.approach_distance_mm,
+            if ap.set_by == "grasp file" { "from the grasp file" } else { "--max-tilt-deg; no grasp file" },
+        );
+        if self.grasps.is_empty() {
+            s += "          none";
+            if let Some(p) = missing_file {
+                s += &format!(": no patch the cup seals on; give the part a grasp file ({})", p.display());
+            }
+            s += "\n";
+        } else {
+            let last = if r.kind == "suction" { "cup r (mm)" } else { "opening (mm)" };
+            s += &format!(
+                "  {:>3}  {:<16} {:>4}  {:<27}  {:<24}  {last}\n",
+                "#", "name", "prio", "TCP x, y, z (mm)", "approach (unit)"
+            );
+            for g in &self.grasps {
+                let [x, y, z] = g.tcp_mm;
+                // Rounded first, so that no "-0.000" shows.
+                let [ax, ay, az] = g.approach.map(|v| (v * 1000.0).round() / 1000.0 + 0.0);
+                s += &format!(
+                    "  {:>3}  {:<16} {:>4}  ({x:>7.2}, {y:>7.2}, {z:>7.2})  ({ax:>+6.3}, {ay:>+6.3}, {az:>+6.3})  {:>6.1}\n",
+                    g.number,
+                    g.name,
+                    g.priority,
+                    g.cup_radius_mm.or(g.opening_mm).unwrap_or(f64::NAN),
+                );
+            }
+        }
+        s += &format!(
+            "coverage  {:.1} % of part orientations have a grasp within {:.0}° of straight down \
+             ({} grasp{} counting symmetric copies)\n",
+            self.orientation_coverage * 100.0,
+            ap.max_tilt_deg,
+            self.expanded_grasps,
+            if self.expanded_grasps == 1 { "" } else { "s" },
+        );
+        if let Some(p) = &self.picture {
+            s += &format!("picture   {}\n", p.display());
+        }
         s
     }
 }

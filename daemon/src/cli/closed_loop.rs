@@ -99,6 +99,10 @@ pub struct Summary {
     pub vision_ms_p50: f64,
     pub vision_ms_p99: f64,
     pub capture_ms_p50: f64,
+    /// Registrations per trigger (mean), and the triggers answered on the
+    /// pick-first rank bound with segments still waiting.
+    pub registrations_mean: f64,
+    pub bound_stops: u32,
     pub bins: Vec<BinRun>,
 }
 
@@ -126,7 +130,14 @@ pub fn run_cell(
     let model = ObjectModel::try_new(0, mesh.vertices().to_vec(), body.diameter_m, !body.symmetries.is_asymmetric())
         .with_context(|| format!("evaluation model of {name}"))?;
     let surface: Vec<_> = body.samples.points.iter().step_by(4).copied().collect();
-    let judge = Judge { model: &model, surface: &surface, threshold: 0.1, contact_m: 0.003, params: &settings.params };
+    let judge = Judge {
+        model: &model,
+        surface: &surface,
+        contact_surface: &body.samples.points,
+        threshold: 0.1,
+        contact_m: 0.003,
+        params: &settings.params,
+    };
     let approach = *part.pick[&0].approach();
     let mut sim_part = SimPart::from_cad(&mesh, 32).with_context(|| format!("collision shape of {name}"))?;
     let mut summary = Summary {
@@ -136,6 +147,7 @@ pub fn run_cell(
         ..Summary::default()
     };
     let (mut vision_ms, mut capture_ms) = (Vec::new(), Vec::new());
+    let mut registrations = Vec::new();
     let (mut triggers_until_2, mut good_until_2) = (0u32, 0u32);
     let mut cleared = Vec::new();
     for b in 0..a.bins {
@@ -161,6 +173,8 @@ pub fn run_cell(
             let result = pick_in_frame(&frame, part, params, settings, &|| false, &mut |_| {});
             let ms = t.elapsed().as_secs_f64() * 1e3;
             vision_ms.push(ms);
+            registrations.push(result.registrations as f64);
+            summary.bound_stops += u32::from(result.stopped_on_bound);
             let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let (good, status) = match &result.outcome {
                 Err(np) => {
@@ -213,11 +227,14 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
                 left,
+                result.registrations,
+                result.segments,
+                if result.stopped_on_bound { " (pick-first bound)" } else { "" },
                 capture_ms.last().copied().unwrap_or(0.0)
             );
         }
@@ -232,6 +249,7 @@ pub fn run_cell(
     summary.vision_ms_p50 = percentile(&vision_ms, 0.5);
     summary.vision_ms_p99 = percentile(&vision_ms, 0.99);
     summary.capture_ms_p50 = percentile(&capture_ms, 0.5);
+    summary.registrations_mean = registrations.iter().sum::<f64>() / registrations.len().max(1) as f64;
     Ok(summary)
 }
 

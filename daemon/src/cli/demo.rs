@@ -62,6 +62,10 @@ pub struct DemoArgs {
     /// NoPicks by reason, parts, vision and capture times) as JSON.
     #[arg(long, requires = "closed_loop")]
     summary_json: Option<PathBuf>,
+    /// Closed loop: register every segment before choosing a grasp (the
+    /// full-frame cycle) instead of pick-first.
+    #[arg(long, requires = "closed_loop")]
+    full_frame: bool,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -96,6 +100,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     if a.closed_loop {
         let params = zerobp_pipeline::PipelineParams {
             budget: crate::serve::worker::serving_budget(crate::serve::config::CycleConfig::default().max_instances),
+            pick_first: zerobp_pipeline::first::PickFirst {
+                enabled: !a.full_frame,
+                ..zerobp_pipeline::first::PickFirst::default()
+            },
             ..zerobp_pipeline::PipelineParams::default()
         };
         let settings = zerobp_pipeline::PickSettings::default();

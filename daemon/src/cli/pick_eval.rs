@@ -172,9 +172,16 @@ pub fn run(a: &PickEvalArgs) -> Result<()> {
         let mesh = load_mesh(&o.mesh_path, Units::Millimetres)?.mesh;
         let samples = mesh.sample_surface(20_000, 0x9a5b);
         let file = find_grasp_file(&[grasp_file_path(&o.mesh_path)])?;
-        let g =
-            resolve_grasps(file.as_ref(), &a.gripper, &samples.points, &samples.normals, &own_cup, default_approach)
-                .with_context(|| format!("grasps of {}", o.mesh_path.display()))?;
+        let g = resolve_grasps(
+            file.as_ref(),
+            &a.gripper,
+            &samples.points,
+            &samples.normals,
+            &o.symmetries,
+            &own_cup,
+            default_approach,
+        )
+        .with_context(|| format!("grasps of {}", o.mesh_path.display()))?;
         let (gripper, grasps, approach, steps, source) = (g.gripper, g.grasps, g.approach, g.continuous_steps, g.from);
         tracing::info!(obj_id, grasps = grasps.len(), gripper = ?gripper.shape, symmetries = %o.symmetries.summary(), "{source}");
         let pick = PickModel::new(&grasps, &o.symmetries, steps, approach, samples.points.clone())?;
@@ -236,7 +243,8 @@ pub fn run(a: &PickEvalArgs) -> Result<()> {
         let Some(gripper) = counts.iter().max_by_key(|(_, n)| **n).and_then(|(id, _)| grippers.get(id)) else {
             continue;
         };
-        let scene = PickScene { points_in_camera: &cloud, bin: &bin, base_from_camera: &base_from_camera };
+        let scene =
+            PickScene { points_in_camera: &cloud, bin: &bin, base_from_camera: &base_from_camera, depth: Some(&df) };
 
         let candidates: Vec<PoseCandidate> = by_image
             .get(&(frame.scene_id, frame.im_id))
@@ -368,6 +376,7 @@ impl Ctx<'_> {
         let judge = Judge {
             model,
             surface: &self.obstacles[&cand.model_id],
+            contact_surface: self.models[&cand.model_id].points_in_model(),
             threshold: self.threshold,
             contact_m: 0.003,
             params: self.params,
@@ -384,6 +393,8 @@ impl Ctx<'_> {
         };
         if v.in_contact {
             t.in_contact += 1;
+        } else {
+            tracing::debug!(obj_id = cand.model_id, grasp = %c.grasp_name, "the chosen grasp's centre is off the true surface");
         }
         match v.rejected {
             None => t.successes += 1,
@@ -399,6 +410,7 @@ fn rejection_name(r: Rejection) -> &'static str {
         Rejection::TooTilted => "too tilted",
         Rejection::OutOfReach => "out of reach",
         Rejection::WallCollision => "wall",
+        Rejection::NoSurface => "surface not in the depth",
         Rejection::SceneCollision => "other parts",
     }
 }
@@ -411,6 +423,7 @@ fn reason_name(r: GraspHurdle) -> &'static str {
         GraspHurdle::TooTilted => "too tilted",
         GraspHurdle::OutOfReach => "out of reach",
         GraspHurdle::WallCollision => "walls",
+        GraspHurdle::NoSurface => "surface not in the depth",
         GraspHurdle::SceneCollision => "collisions",
     }
 }
@@ -448,6 +461,7 @@ fn naive_pick(
             clearance_m: 0.0,
             height_m: 0.0,
             tilt_rad: 0.0,
+            rank: 0.0,
             considered: 1,
             feasible: 1,
             rejections: Default::default(),

@@ -206,6 +206,7 @@ impl Loader {
             &self.gripper,
             &body.samples.points,
             &body.samples.normals,
+            &body.symmetries,
             &OwnCup::default(),
             ApproachLimits::default(),
         )

@@ -1,0 +1,519 @@
+//! The pick-first cycle: register the most pickable segments first and
+//! answer as soon as no segment left can give a better grasp.
+//!
+//! A cycle needs one good pick, not every pose in the bin. Before any
+//! registration each segment gets a pickability prior from the depth alone
+//! ([`segment_priors`]): how high its top lies over the bin floor, how much
+//! of its outline is exposed (the depth falls away outside it rather than
+//! rising over it), its size against the part's, and its distance to the
+//! walls. Segments are registered in that order, a wave of
+//! [`PickFirst::wave`] at a time; every verified pose is grasp-checked at
+//! once against the whole scene cloud (unregistered parts are obstacles like
+//! any other points). After each wave the best feasible grasp's rank is
+//! compared with [`zerobp_core::grasp::rank_bound`] of every segment still
+//! waiting — its highest point plus an allowance, the best score, full
+//! clearance, the first priority — and the cycle answers once no waiting
+//! segment can beat it, or when the registration budget is spent.
+//!
+//! The second pass works locally: a segment whose pose fails verification
+//! is split at its boundaries and the pieces join the queue; what a good
+//! pose leaves of its own segment joins it as a new segment; a waiting
+//! segment that a believable pose already explains is that part's fragment
+//! and is not registered. Full-frame mode ([`crate::passes::register_segments`])
+//! stays for `estimate` and `eval`, where every pose counts.
+
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+use zerobp_core::frame::bin::BinBox;
+use zerobp_core::frame::depth::DepthFrame;
+use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
+use zerobp_core::frame::verify::suppress_duplicates;
+use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::grasp::{
+    GraspHurdle, NoPick as GraspNoPick, PickChoice, PickScene, PoseCandidate, RejectionCounts, choose_grasp,
+    dominant_reason, rank_bound,
+};
+
+use crate::frame::min_segment_pixels;
+use crate::params::PipelineParams;
+use crate::passes::{Candidate, components, explained, par_map, register_pixels};
+use crate::pick::{PickSettings, PickablePart};
+
+/// Settings of the pick-first cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PickFirst {
+    /// Register in pickability order and stop at the bound (true), or
+    /// register every segment first (false: the full-frame cycle).
+    pub enabled: bool,
+    /// Segments registered between two bound checks (fixed, so that the
+    /// result does not depend on the thread count).
+    pub wave: usize,
+    /// A grasp point may lie this far above a segment's highest measured
+    /// point (pose error, the cup's first contact).
+    pub height_allowance_m: f64,
+    /// Weights of the prior: height over the floor (per bin depth),
+    /// exposed share of the outline, size (per the part's expected pixels,
+    /// capped at 1), distance to the walls (per part diameter, capped at 1).
+    pub prior_height: f64,
+    pub prior_exposure: f64,
+    pub prior_size: f64,
+    pub prior_walls: f64,
+}
+
+impl Default for PickFirst {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            wave: 2,
+            height_allowance_m: 0.005,
+            prior_height: 1.0,
+            prior_exposure: 0.5,
+            prior_size: 0.25,
+            prior_walls: 0.25,
+        }
+    }
+}
+
+/// A segment's pickability before registration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SegmentPrior {
+    /// Height of the segment's highest points over the bin floor (the 95th
+    /// percentile, against single noisy pixels).
+    pub top_m: f64,
+    /// Share of the outline where the depth outside is farther (or missing):
+    /// the segment lies on top there.
+    pub exposure: f64,
+    /// Pixels against the part's expected visible pixels, capped at 1.
+    pub size: f64,
+    /// Distance of the centroid to the nearest wall per part diameter,
+    /// capped at 1.
+    pub walls: f64,
+    /// The weighted sum, higher first.
+    pub prior: f64,
+}
+
+/// The pickability prior of each of `segs` (see the module documentation).
+pub fn segment_priors(
+    df: &DepthFrame,
+    segs: &[Segment],
+    bin: &BinBox,
+    diameter_m: f64,
+    p: &PickFirst,
+) -> Vec<SegmentPrior> {
+    let (w, h) = (df.width() as usize, df.height() as usize);
+    let mut label = vec![u32::MAX; w * h];
+    for (k, s) in segs.iter().enumerate() {
+        for &i in &s.pixels {
+            label[i as usize] = k as u32;
+        }
+    }
+    segs.iter().enumerate().map(|(k, s)| prior_of(df, s, k as u32, &label, bin, diameter_m, p)).collect()
+}
+
+fn prior_of(
+    df: &DepthFrame,
+    s: &Segment,
+    k: u32,
+    label: &[u32],
+    bin: &BinBox,
+    diameter_m: f64,
+    p: &PickFirst,
+) -> SegmentPrior {
+    let (w, h) = (df.width() as usize, df.height() as usize);
+    let bin_from_camera = bin.camera_from_bin.inverse();
+    let in_bin: Vec<Point3<f64>> =
+        s.pixels.iter().filter_map(|&i| df.point_at(i as usize)).map(|q| bin_from_camera * q).collect();
+    let mut heights: Vec<f64> = in_bin.iter().map(|q| q.z).collect();
+    heights.sort_by(f64::total_cmp);
+    let top_m = heights.get(((heights.len().max(1) - 1) as f64 * 0.95) as usize).copied().unwrap_or(0.0);
+    // The outline: segment pixels with a 4-neighbour outside the segment.
+    let step = 0.003f32;
+    let (mut exposed, mut covered) = (0usize, 0usize);
+    for &i in &s.pixels {
+        let i = i as usize;
+        let (u, v) = (i % w, i / w);
+        let z = df.depth_at(i);
+        let neighbours =
+            [(u > 0).then(|| i - 1), (u + 1 < w).then(|| i + 1), (v > 0).then(|| i - w), (v + 1 < h).then(|| i + w)];
+        for j in neighbours.into_iter().flatten() {
+            if label[j] == k {
+                continue;
+            }
+            let zn = df.depth_at(j);
+            if zn <= 0.0 || zn > z + step {
+                exposed += 1;
+            } else if zn < z - step {
+                covered += 1;
+            }
+        }
+    }
+    let exposure = if exposed + covered == 0 { 0.5 } else { exposed as f64 / (exposed + covered) as f64 };
+    let z = s.mean_depth_m.max(0.1);
+    let expected =
+        0.25 * std::f64::consts::PI * (diameter_m * df.intrinsics.fx / z) * (diameter_m * df.intrinsics.fy / z);
+    let size = (s.pixels.len() as f64 / (0.5 * expected).max(1.0)).min(1.0);
+    let centroid = in_bin.iter().fold(nalgebra::Vector3::zeros(), |a, q| a + q.coords) / in_bin.len().max(1) as f64;
+    let [ix, iy, iz] = bin.inner_m;
+    let to_wall = (ix / 2.0 - centroid.x.abs()).min(iy / 2.0 - centroid.y.abs()).max(0.0);
+    let walls = (to_wall / diameter_m.max(1e-6)).min(1.0);
+    let depth = if iz > 0.0 { iz } else { 0.1 };
+    let prior =
+        p.prior_height * top_m / depth + p.prior_exposure * exposure + p.prior_size * size + p.prior_walls * walls;
+    SegmentPrior { top_m, exposure, size, walls, prior }
+}
+
+/// A segment waiting for registration.
+struct Waiting {
+    seg: Segment,
+    prior: SegmentPrior,
+    /// A piece of a split or a remainder: not split again.
+    derived: bool,
+}
+
+/// What the pick-first loop found.
+#[derive(Debug)]
+pub struct FirstResult {
+    /// Verified candidates (duplicates suppressed), best first.
+    pub candidates: Vec<Candidate>,
+    /// The best pick, or the grasp hurdles of every candidate tried.
+    pub choice: Result<PickChoice, GraspNoPick>,
+    /// Candidates that reached the score threshold and were grasp-checked.
+    pub checked: usize,
+    pub registrations: usize,
+    /// Segments (and pieces) still waiting when the cycle answered.
+    pub left_waiting: usize,
+    /// Waiting segments skipped as fragments of a found part.
+    pub fragments: usize,
+    /// The cycle answered on the bound, before the queue or budget ran out.
+    pub stopped_on_bound: bool,
+}
+
+/// Registers `segs` in pickability order until the best feasible grasp can
+/// no longer be beaten (see the module documentation).
+#[allow(clippy::too_many_arguments)]
+pub fn pick_first(
+    df: &DepthFrame,
+    segs: &[Segment],
+    bin: &BinBox,
+    scene: &PickScene<'_>,
+    part: &PickablePart,
+    params: &PipelineParams,
+    pick: &PickSettings,
+    should_stop: &(dyn Fn() -> bool + Sync),
+) -> FirstResult {
+    let model = &part.part;
+    let pf = &params.pick_first;
+    let sp = &params.second_pass;
+    let budget = params.budget.max_instances + params.budget.max_second_pass;
+    let threads = if model.registrar.concurrent() { params.budget.threads } else { 1 };
+    let priors = segment_priors(df, segs, bin, model.diameter_m, pf);
+    let mut queue: Vec<Waiting> =
+        segs.iter().zip(priors).map(|(s, prior)| Waiting { seg: s.clone(), prior, derived: false }).collect();
+    let explain_tol = sp.explain_tol_frac * model.diameter_m;
+    let mut poses: Vec<(Rigid3, f64)> = Vec::new();
+    // The best pick so far, with the pose it grasps.
+    let mut best: Option<(PickChoice, Candidate)> = None;
+    let mut rejections = RejectionCounts::default();
+    let (mut considered, mut checked, mut registrations, mut fragments) = (0usize, 0usize, 0usize, 0usize);
+    let mut stopped_on_bound = false;
+    while registrations < budget && !should_stop() {
+        // A waiting segment mostly explained by a believable pose is that
+        // part's fragment.
+        let believable: Vec<Rigid3> = poses.iter().filter(|p| p.1 >= sp.believable_score).map(|p| p.0).collect();
+        let before = queue.len();
+        queue.retain(|wt| {
+            !believable.iter().any(|pose| {
+                let probe: Vec<u32> = wt.seg.pixels.iter().step_by(sp.fragment_probe_stride.max(1)).copied().collect();
+                share(&explained(df, &probe, &model.tree, pose, explain_tol)) >= sp.fragment_share
+            })
+        });
+        fragments += before - queue.len();
+        if queue.is_empty() {
+            break;
+        }
+        queue.sort_by(|a, b| b.prior.prior.total_cmp(&a.prior.prior));
+        if let Some((b, _)) = &best {
+            let bound = queue
+                .iter()
+                .map(|wt| rank_bound(&pick.params, bin, wt.prior.top_m + pf.height_allowance_m))
+                .fold(f64::NEG_INFINITY, f64::max);
+            if b.rank >= bound {
+                stopped_on_bound = true;
+                break;
+            }
+        }
+        let n = pf.wave.max(1).min(queue.len()).min(budget - registrations);
+        let wave: Vec<Waiting> = queue.drain(..n).collect();
+        let reg = |wt: &Waiting| register_pixels(df, &wt.seg.pixels, model, params);
+        let results = par_map(&wave, threads, should_stop, &reg);
+        registrations += results.iter().filter(|r| r.is_some()).count();
+        let mut fresh: Vec<(Rigid3, f64)> = Vec::new();
+        for (wt, r) in wave.into_iter().zip(results) {
+            match r {
+                Some((pose, score)) if score >= sp.failed_score || wt.derived => {
+                    if score >= sp.believable_score {
+                        // What the pose leaves of its own segment.
+                        let e = explained(df, &wt.seg.pixels, &model.tree, &pose, explain_tol);
+                        let n_explained = e.iter().filter(|&&x| x).count();
+                        let rest: Vec<u32> =
+                            wt.seg.pixels.iter().zip(&e).filter(|&(_, &x)| !x).map(|(&p, _)| p).collect();
+                        for c in components(&rest, df.width()) {
+                            if c.len() as f64 >= sp.remainder_share * n_explained as f64
+                                && c.len() >= sp.remainder_min_pixels
+                            {
+                                queue.push(derived(df, c, bin, model.diameter_m, pf));
+                            }
+                        }
+                    }
+                    fresh.push((pose, score));
+                }
+                _ if wt.derived => {}
+                _ => {
+                    // No believable pose: it may join several parts.
+                    let seg_params = SegmentParams {
+                        min_pixels: min_segment_pixels(
+                            df,
+                            model.diameter_m,
+                            wt.seg.mean_depth_m,
+                            params.segment.min_pixels,
+                            params.budget.min_segment_frac,
+                        ),
+                        ..params.segment
+                    };
+                    let pieces = split_by_boundaries(df, &wt.seg.pixels, &seg_params);
+                    if pieces.len() >= 2 {
+                        for piece in pieces.into_iter().take(sp.pieces_per_split) {
+                            queue.push(derived(df, piece.pixels, bin, model.diameter_m, pf));
+                        }
+                    }
+                }
+            }
+        }
+        // Grasp-check the new poses that are not duplicates of better ones.
+        let start = poses.len();
+        poses.extend(fresh);
+        let keep = kept(&poses, model, params);
+        let new: Vec<PoseCandidate> = keep
+            .iter()
+            .filter(|&&k| k >= start && poses[k].1 >= pick.min_score)
+            .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
+            .collect();
+        if new.is_empty() {
+            continue;
+        }
+        checked += new.len();
+        match choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params) {
+            Ok(c) => {
+                considered += c.considered;
+                add(&mut rejections, &c.rejections);
+                if best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
+                    let k = new[c.candidate];
+                    best = Some((c, Candidate { camera_from_model: k.camera_from_model, score: k.score }));
+                }
+            }
+            Err(np) => {
+                considered += np.considered;
+                add(&mut rejections, &np.rejections);
+            }
+        }
+    }
+    let keep = kept(&poses, model, params);
+    let mut candidates: Vec<Candidate> =
+        keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
+    candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let choice = match best {
+        Some((mut c, chosen)) => {
+            // A later, better-scored duplicate may have suppressed the
+            // chosen pose; its grasp ranked lower, so the pick stands and
+            // its pose is listed.
+            let at = match candidates.iter().position(|k| *k == chosen) {
+                Some(at) => at,
+                None => {
+                    let at = candidates.iter().position(|k| k.score < chosen.score).unwrap_or(candidates.len());
+                    candidates.insert(at, chosen);
+                    at
+                }
+            };
+            c.candidate = at;
+            c.considered = considered;
+            c.rejections = rejections;
+            Ok(c)
+        }
+        None => Err(GraspNoPick {
+            reason: if checked == 0 { GraspHurdle::NoCandidates } else { dominant_reason(&rejections) },
+            considered,
+            rejections,
+        }),
+    };
+    tracing::debug!(registrations, checked, fragments, left = queue.len(), stopped_on_bound, "pick-first cycle");
+    FirstResult { candidates, choice, checked, registrations, left_waiting: queue.len(), fragments, stopped_on_bound }
+}
+
+/// The share of `true` in `flags` (0 for none).
+fn share(flags: &[bool]) -> f64 {
+    flags.iter().filter(|&&x| x).count() as f64 / flags.len().max(1) as f64
+}
+
+/// A piece of a split or a remainder, with its own prior.
+fn derived(df: &DepthFrame, pixels: Vec<u32>, bin: &BinBox, diameter_m: f64, p: &PickFirst) -> Waiting {
+    let seg = Segment::from_pixels(df, pixels);
+    let prior = segment_priors(df, std::slice::from_ref(&seg), bin, diameter_m, p)[0];
+    Waiting { seg, prior, derived: true }
+}
+
+/// Indices of `poses` that survive duplicate suppression.
+fn kept(poses: &[(Rigid3, f64)], model: &crate::PartModel, params: &PipelineParams) -> Vec<usize> {
+    suppress_duplicates(
+        poses,
+        params.verify.duplicate_translation_frac * model.diameter_m,
+        params.verify.duplicate_rotation_rad,
+        !model.symmetries.continuous.is_empty(),
+        &model.symmetries.discrete,
+    )
+}
+
+fn add(total: &mut RejectionCounts, r: &RejectionCounts) {
+    total.no_grasps += r.no_grasps;
+    total.outside_bin += r.outside_bin;
+    total.too_tilted += r.too_tilted;
+    total.out_of_reach += r.out_of_reach;
+    total.wall_collision += r.wall_collision;
+    total.no_surface += r.no_surface;
+    total.scene_collision += r.scene_collision;
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use nalgebra::{Translation3, Vector3};
+    use zerobp_core::geometry::mesh::TriMesh;
+    use zerobp_core::grasp::{ApproachLimits, AutoGraspParams, PickModel};
+
+    use super::*;
+    use crate::passes::register_segments;
+    use crate::pick::auto_suction;
+    use crate::testkit::{Oracle, model_of, render};
+
+    /// Five 60 × 40 × 8 mm plates lying flat in a bin 0.5 m under the
+    /// camera: four on the floor, one `lift_m` higher in the middle.
+    struct Pile {
+        df: DepthFrame,
+        segs: Vec<Segment>,
+        bin: BinBox,
+        part: PickablePart,
+        truths: Vec<Rigid3>,
+        scene_points: Vec<Point3<f64>>,
+    }
+
+    fn pile(lift_m: f64) -> Pile {
+        let mesh = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.004), Point3::new(0.03, 0.02, 0.004));
+        let bin = BinBox {
+            camera_from_bin: Rigid3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(std::f64::consts::PI, 0.0, 0.0)),
+            inner_m: [0.26, 0.19, 0.15],
+        };
+        let at = |x: f64, y: f64, z: f64| {
+            bin.camera_from_bin * Rigid3::from_parts(Translation3::new(x, y, 0.004 + z), Default::default())
+        };
+        let truths = vec![
+            at(0.0, 0.0, lift_m),
+            at(-0.065, -0.045, 0.0),
+            at(0.065, -0.045, 0.0),
+            at(-0.065, 0.045, 0.0),
+            at(0.065, 0.045, 0.0),
+        ];
+        let parts: Vec<(&TriMesh, Rigid3)> = truths.iter().map(|t| (&mesh, *t)).collect();
+        let (df, owner) = render(&parts);
+        let of = |n: u8| -> Vec<u32> { (0..owner.len()).filter(|&i| owner[i] == n).map(|i| i as u32).collect() };
+        let segs: Vec<Segment> = (1..=5).map(|n| Segment::from_pixels(&df, of(n))).collect();
+        let full_view = segs.iter().map(|s| s.pixels.len()).collect();
+        let mut model = model_of(&mesh);
+        let centroid_in_model = Point3::origin();
+        model.registrar = Box::new(Oracle { truths: truths.clone(), centroid_in_model, full_view });
+        let auto = auto_suction(
+            &model.points,
+            &model.normals,
+            &model.symmetries,
+            &[0.01],
+            0.1,
+            45f64.to_radians(),
+            &AutoGraspParams::default(),
+        )
+        .expect("cup");
+        let pick = PickModel::new(&auto.grasps, &model.symmetries, 12, ApproachLimits::default(), model.points.clone())
+            .expect("pick model");
+        let part = PickablePart { part: model, pick: BTreeMap::from([(0, pick)]), gripper: auto.gripper };
+        let scene_points = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        Pile { df, segs, bin, part, truths, scene_points }
+    }
+
+    fn run(p: &Pile, params: &PipelineParams) -> FirstResult {
+        let base = p.bin.camera_from_bin.inverse();
+        let scene =
+            PickScene { points_in_camera: &p.scene_points, bin: &p.bin, base_from_camera: &base, depth: Some(&p.df) };
+        pick_first(&p.df, &p.segs, &p.bin, &scene, &p.part, params, &PickSettings::default(), &|| false)
+    }
+
+    fn same(a: &Rigid3, b: &Rigid3) -> bool {
+        a.rotation.angle_to(&b.rotation) < 1e-6 && (a.translation.vector - b.translation.vector).norm() < 1e-6
+    }
+
+    #[test]
+    fn the_part_on_top_is_picked_before_the_rest_is_registered() {
+        let p = pile(0.05);
+        let params = PipelineParams::default();
+        let r = run(&p, &params);
+        let c = r.choice.as_ref().expect("a pick");
+        assert!(same(&r.candidates[c.candidate].camera_from_model, &p.truths[0]), "{r:?}");
+        assert!(r.stopped_on_bound, "{r:?}");
+        assert_eq!(r.registrations, params.pick_first.wave, "one wave: {r:?}");
+        // The full-frame cycle registers all five and picks the same grasp.
+        let full = register_segments(&p.df, &p.segs, &p.part.part, &params, &|| false);
+        assert_eq!(full.registrations, 5);
+        let base = p.bin.camera_from_bin.inverse();
+        let scene =
+            PickScene { points_in_camera: &p.scene_points, bin: &p.bin, base_from_camera: &base, depth: Some(&p.df) };
+        let cands: Vec<PoseCandidate> = full
+            .candidates
+            .iter()
+            .map(|k| PoseCandidate { model_id: 0, camera_from_model: k.camera_from_model, score: k.score })
+            .collect();
+        let f = choose_grasp(&cands, &p.part.pick, &p.part.gripper, &scene, &PickSettings::default().params)
+            .expect("a full-frame pick");
+        assert!(same(&f.camera_from_gripper, &c.camera_from_gripper), "{f:?} vs {c:?}");
+        assert!((f.rank - c.rank).abs() < 1e-12);
+    }
+
+    #[test]
+    fn without_a_part_standing_out_every_segment_is_registered() {
+        let p = pile(0.0);
+        let r = run(&p, &PipelineParams::default());
+        assert!(r.choice.is_ok(), "{r:?}");
+        assert!(!r.stopped_on_bound, "no waiting part can be ruled out: {r:?}");
+        assert_eq!((r.registrations, r.candidates.len()), (5, 5), "{r:?}");
+    }
+
+    #[test]
+    fn the_cycle_does_not_depend_on_the_thread_count() {
+        let p = pile(0.05);
+        let run_with = |threads| {
+            let mut params = PipelineParams::default();
+            params.budget.threads = threads;
+            let r = run(&p, &params);
+            (r.candidates, r.choice, r.registrations, r.stopped_on_bound)
+        };
+        assert_eq!(run_with(1), run_with(2));
+    }
+
+    #[test]
+    fn the_prior_ranks_the_higher_exposed_segment_first() {
+        let p = pile(0.05);
+        let priors = segment_priors(&p.df, &p.segs, &p.bin, p.part.part.diameter_m, &PickFirst::default());
+        assert!((priors[0].top_m - 0.058).abs() < 0.002, "{priors:?}");
+        for q in &priors[1..] {
+            assert!(q.top_m < 0.01 && q.prior < priors[0].prior, "{priors:?}");
+            assert!(q.exposure > 0.9, "lying free on the floor: {q:?}");
+        }
+    }
+}
