@@ -182,7 +182,7 @@ pub fn run_cell(
                     if let Some(h) = np.hurdle {
                         count(&mut run.nograsp_hurdles, format!("{h:?}"));
                     }
-                    (false, format!("NoPick({:?})", np.reason))
+                    (false, format!("NoPick({:?}: {})", np.reason, np.text))
                 }
                 Ok(c) => {
                     let cand = &result.candidates[c.candidate];

@@ -10,6 +10,7 @@
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -33,6 +34,12 @@ pub struct Capture {
 /// A depth camera.
 pub trait Camera: Send {
     fn capture(&mut self) -> Result<Capture>;
+    /// The cycle's reply is out: a source that needs time to produce a
+    /// frame may start the next one now, while the robot moves (the sim
+    /// camera renders its next pile; a real camera's exposure is the
+    /// capture itself). Whatever is left of that time shows as capture
+    /// time in the next cycle, never as vision time.
+    fn prepare_next(&mut self) {}
     /// For the startup log line.
     fn describe(&self) -> String;
 }
@@ -97,14 +104,17 @@ pub fn sim_config(count: [usize; 2], scale: f64) -> Result<SceneConfig> {
     Ok(SceneConfig { intrinsics, count_min: count[0], count_max: count[1], threads: 1, ..base })
 }
 
-/// A live synthetic bin: every capture drops a fresh pile.
+/// A live synthetic bin: every capture drops a fresh pile. The next pile is
+/// rendered on a thread of its own between a cycle's reply and the next
+/// trigger ([`Camera::prepare_next`]).
 #[derive(Debug)]
 pub struct SimCamera {
-    part: SimPart,
+    part: Arc<SimPart>,
     cfg: SceneConfig,
     seed: u64,
     n: u64,
     name: String,
+    next: Option<std::thread::JoinHandle<Result<Capture>>>,
 }
 
 impl SimCamera {
@@ -112,16 +122,39 @@ impl SimCamera {
     pub fn new(name: &str, mesh: &TriMesh, count: [usize; 2], seed: u64, scale: f64) -> Result<Self> {
         let part = SimPart::from_cad(mesh, 32).with_context(|| format!("sim camera: collision shape of {name}"))?;
         let cfg = sim_config(count, scale)?;
-        Ok(Self { part, cfg, seed, n: 0, name: name.to_string() })
+        Ok(Self { part: Arc::new(part), cfg, seed, n: 0, name: name.to_string(), next: None })
+    }
+
+    /// Pile `n` (1-based) of this camera's sequence.
+    fn render(part: &SimPart, cfg: &SceneConfig, seed: u64, n: u64) -> Result<Capture> {
+        let seed = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (n - 1);
+        let out = synth_scene(part, cfg, seed).with_context(|| format!("sim camera: pile {n}"))?;
+        sim_capture(&out, format!("sim{n:06}"))
     }
 }
 
 impl Camera for SimCamera {
     fn capture(&mut self) -> Result<Capture> {
-        let seed = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.n;
         self.n += 1;
-        let out = synth_scene(&self.part, &self.cfg, seed).with_context(|| format!("sim camera: pile {}", self.n))?;
-        sim_capture(&out, format!("sim{:06}", self.n))
+        match self.next.take() {
+            Some(h) => h.join().unwrap_or_else(|_| bail!("sim camera: the render of pile {} panicked", self.n)),
+            None => Self::render(&self.part, &self.cfg, self.seed, self.n),
+        }
+    }
+
+    fn prepare_next(&mut self) {
+        if self.next.is_some() {
+            return;
+        }
+        let (part, cfg, seed, n) = (self.part.clone(), self.cfg, self.seed, self.n + 1);
+        match std::thread::Builder::new()
+            .name("zerobp-sim-render".into())
+            .spawn(move || Self::render(&part, &cfg, seed, n))
+        {
+            Ok(h) => self.next = Some(h),
+            // Rendered at the next capture instead.
+            Err(e) => tracing::warn!("sim camera: cannot start the render thread ({e}); rendering at capture"),
+        }
     }
 
     fn describe(&self) -> String {
@@ -218,6 +251,21 @@ mod tests {
         img.save(dir.join("depth.png")).expect("write the test fixture");
         std::fs::write(dir.join("camera.json"), r#"{"fx":50,"fy":50,"cx":32,"cy":24,"depth_scale":0.1}"#)
             .expect("write the test fixture");
+    }
+
+    #[test]
+    fn the_sim_camera_renders_the_same_piles_ahead_of_time() {
+        let mesh =
+            TriMesh::cuboid(nalgebra::Point3::new(-0.03, -0.02, -0.005), nalgebra::Point3::new(0.03, 0.02, 0.005));
+        let mut on_demand = SimCamera::new("plate", &mesh, [2, 3], 11, 0.2).expect("sim camera");
+        let mut ahead = SimCamera::new("plate", &mesh, [2, 3], 11, 0.2).expect("sim camera");
+        for _ in 0..2 {
+            let a = on_demand.capture().expect("capture");
+            ahead.prepare_next();
+            assert!(ahead.next.is_some(), "the next pile renders in the background");
+            let b = ahead.capture().expect("capture");
+            assert_eq!((a.name.as_str(), a.depth.depth_m()), (b.name.as_str(), b.depth.depth_m()));
+        }
     }
 
     #[test]

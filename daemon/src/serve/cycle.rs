@@ -111,10 +111,25 @@ pub enum Action {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
-    CycleDone { seq: u32, part_id: u16, status: Status, cycle_ms: Millis, candidates: u16, score: f32, text: String },
-    LinkLost { silent_ms: Millis },
+    CycleDone {
+        seq: u32,
+        part_id: u16,
+        status: Status,
+        cycle_ms: Millis,
+        /// Trigger to frame captured (`None`: the capture never finished).
+        /// The rest of `cycle_ms` is vision.
+        capture_ms: Option<Millis>,
+        candidates: u16,
+        score: f32,
+        text: String,
+    },
+    LinkLost {
+        silent_ms: Millis,
+    },
     LinkRestored,
-    LateResultDiscarded { seq: u32 },
+    LateResultDiscarded {
+        seq: u32,
+    },
     Reloaded(ReloadReport),
 }
 
@@ -129,6 +144,8 @@ struct Running {
     seq: u32,
     part_id: u16,
     started_ms: Millis,
+    /// When the frame was captured.
+    captured_at_ms: Option<Millis>,
     stage: Stage,
     stage_deadline_ms: Millis,
 }
@@ -246,7 +263,7 @@ impl Controller {
             return;
         }
         let refuse = |s: &mut Self, status: Status, text: String, out: &mut Vec<Action>| {
-            s.reply(now, seq, part_id, now, status, None, 0.0, 0, text, out);
+            s.reply(now, seq, part_id, (now, None), status, None, 0.0, 0, text, out);
         };
         if self.answered.contains(&seq) {
             self.counters.duplicates += 1;
@@ -270,6 +287,7 @@ impl Controller {
                 seq,
                 part_id,
                 started_ms: now,
+                captured_at_ms: None,
                 stage: Stage::Capture,
                 stage_deadline_ms: now + self.timing.capture_ms.min(self.timing.budget_ms),
             });
@@ -305,7 +323,12 @@ impl Controller {
             WorkerReport::Captured { .. } => {
                 let end = run.started_ms + self.timing.budget_ms.saturating_sub(self.timing.reply_ms);
                 let deadline = (now + self.timing.estimate_ms).min(end);
-                self.running = Some(Running { stage: Stage::Estimate, stage_deadline_ms: deadline, ..run });
+                self.running = Some(Running {
+                    stage: Stage::Estimate,
+                    stage_deadline_ms: deadline,
+                    captured_at_ms: Some(now),
+                    ..run
+                });
             }
             WorkerReport::Reloaded(_) => {}
             WorkerReport::CaptureFailed { text, .. } => {
@@ -314,7 +337,7 @@ impl Controller {
                     now,
                     seq,
                     run.part_id,
-                    run.started_ms,
+                    (run.started_ms, run.captured_at_ms),
                     Status::Fault(FaultCode::Camera),
                     None,
                     0.0,
@@ -334,7 +357,18 @@ impl Controller {
                     }
                     Outcome::Fault { code, text } => (Status::Fault(code), None, 0.0, 0, text),
                 };
-                self.reply(now, seq, run.part_id, run.started_ms, status, grasp, score, cands, text, out);
+                self.reply(
+                    now,
+                    seq,
+                    run.part_id,
+                    (run.started_ms, run.captured_at_ms),
+                    status,
+                    grasp,
+                    score,
+                    cands,
+                    text,
+                    out,
+                );
             }
         }
     }
@@ -353,7 +387,18 @@ impl Controller {
                     format!("estimate missed its deadline ({} ms into the cycle)", now - run.started_ms),
                 ),
             };
-            self.reply(now, run.seq, run.part_id, run.started_ms, status, None, 0.0, 0, text, out);
+            self.reply(
+                now,
+                run.seq,
+                run.part_id,
+                (run.started_ms, run.captured_at_ms),
+                status,
+                None,
+                0.0,
+                0,
+                text,
+                out,
+            );
         }
         if now >= self.next_hb_ms {
             self.hb_counter = self.hb_counter.wrapping_add(1);
@@ -374,7 +419,7 @@ impl Controller {
         now: Millis,
         seq: u32,
         part_id: u16,
-        started_ms: Millis,
+        (started_ms, captured_at_ms): (Millis, Option<Millis>),
         status: Status,
         grasp: Option<PoseMm>,
         score: f32,
@@ -413,7 +458,17 @@ impl Controller {
             self.send(now, Message::Fault { seq, code, text: wire_text(&text) }, out);
         }
         self.send(now, Message::Result(result), out);
-        out.push(Action::Event(Event::CycleDone { seq, part_id, status, cycle_ms, candidates, score, text }));
+        let capture_ms = captured_at_ms.map(|t| t.saturating_sub(started_ms));
+        out.push(Action::Event(Event::CycleDone {
+            seq,
+            part_id,
+            status,
+            cycle_ms,
+            capture_ms,
+            candidates,
+            score,
+            text,
+        }));
     }
 }
 
@@ -470,6 +525,12 @@ mod tests {
         assert_eq!(r.len(), 1);
         assert_eq!((r[0].seq, r[0].status, r[0].cycle_ms), (42, Status::Ok, 490));
         assert!(r[0].grasp.is_some());
+        // The capture (10 → 100) is reported apart from the vision.
+        let done = a.iter().find_map(|x| match x {
+            Action::Event(Event::CycleDone { cycle_ms, capture_ms, .. }) => Some((*cycle_ms, *capture_ms)),
+            _ => None,
+        });
+        assert_eq!(done, Some((490, Some(90))));
         // Nothing more for 42, ever.
         let a = c.handle(600, Input::Worker(WorkerReport::Done { seq: 42, outcome: pick() }));
         assert!(results(&a).is_empty());

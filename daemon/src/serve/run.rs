@@ -220,6 +220,8 @@ pub async fn serve(
     let mut ctl = Controller::new(timing, part_ids, clock.now_ms());
     let wd_period = notifier.watchdog_period();
     let mut next_wd = 0;
+    // The last cycle's times, for STATUS.
+    let mut last_cycle: Option<String> = None;
     let mut link_up = false;
     let mut dropped_frames = 0u64;
     notifier.ready();
@@ -292,15 +294,19 @@ pub async fn serve(
                     Action::Cancel { seq } => cancel.cancel(seq),
                     Action::Event(ev) => {
                         log_event(&ev);
+                        if let Event::CycleDone { cycle_ms, capture_ms, .. } = ev {
+                            last_cycle = Some(cycle_times(cycle_ms, capture_ms));
+                        }
                         if let Event::CycleDone { .. } | Event::LinkLost { .. } | Event::LinkRestored = ev {
                             let c = ctl.counters;
                             let link = if ctl.link_lost() { "PLC silent" } else { "PLC ok" };
                             notifier.status(&format!(
-                                "{link}; cycles {} (ok {}, no-pick {}, fault {})",
+                                "{link}; cycles {} (ok {}, no-pick {}, fault {}){}",
                                 c.ok + c.no_pick + c.faults,
                                 c.ok,
                                 c.no_pick,
-                                c.faults
+                                c.faults,
+                                last_cycle.as_deref().map(|t| format!("; last cycle {t}")).unwrap_or_default()
                             ));
                         }
                         on_event(&ev);
@@ -330,16 +336,26 @@ pub async fn serve(
     Ok(ctl.counters)
 }
 
+/// A cycle's time as STATUS shows it: the whole, and capture apart from
+/// vision.
+fn cycle_times(cycle_ms: u64, capture_ms: Option<u64>) -> String {
+    match capture_ms {
+        Some(c) => format!("{cycle_ms} ms (capture {c} ms, vision {} ms)", cycle_ms.saturating_sub(c)),
+        None => format!("{cycle_ms} ms (no frame captured)"),
+    }
+}
+
 fn log_event(ev: &Event) {
     match ev {
-        Event::CycleDone { seq, part_id, status, cycle_ms, candidates, score, text } => {
+        Event::CycleDone { seq, part_id, status, cycle_ms, capture_ms, candidates, score, text } => {
             let span = tracing::info_span!("cycle", seq, part_id);
             let _e = span.enter();
+            let vision_ms = capture_ms.map(|c| cycle_ms.saturating_sub(c));
             match status {
                 zerobp_protocol::Status::Fault(_) => {
-                    tracing::warn!(status = %status, cycle_ms, "{text}")
+                    tracing::warn!(status = %status, cycle_ms, capture_ms, vision_ms, "{text}")
                 }
-                _ => tracing::info!(status = %status, cycle_ms, candidates, score, "{text}"),
+                _ => tracing::info!(status = %status, cycle_ms, capture_ms, vision_ms, candidates, score, "{text}"),
             }
         }
         Event::LinkLost { silent_ms } => tracing::warn!(silent_ms, "PLC heartbeat lost"),

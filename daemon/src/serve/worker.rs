@@ -454,6 +454,7 @@ pub fn run_worker(
         }
         let outcome = estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq));
         let _ = reports.send(WorkerReport::Done { seq, outcome });
+        camera.prepare_next();
     }
 }
 
