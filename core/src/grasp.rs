@@ -474,6 +474,13 @@ impl<'a> GraspSurface<'a> {
         Self { points, normals, tree: KdTree3::new(if usable { points } else { &[] }), seeds }
     }
 
+    /// Whether a suction cup of `radius_m` at `grasp` lies on the surface:
+    /// every point of its disc ([`cup_disc_probes`]) within `tolerance_m`
+    /// of a sample.
+    pub fn supports_cup(&self, grasp: &Grasp, radius_m: f64, tolerance_m: f64) -> bool {
+        cup_disc_probes(radius_m).iter().all(|p| self.tree.has_within(&(grasp.model_from_grasp * p), tolerance_m))
+    }
+
     /// [`default_suction_grasps`] for `gripper` (`params.seeds` is the
     /// surface's, set at [`GraspSurface::new`]).
     pub fn suction_grasps(&self, gripper: &Gripper, params: &AutoGraspParams) -> Vec<Grasp> {
@@ -700,6 +707,19 @@ impl PickModel {
         })
     }
 
+    /// Drops the expanded suction grasps of a cup of `radius_m` whose disc
+    /// ([`cup_disc_probes`]) does not lie on the part's surface samples
+    /// within `tolerance_m`: a symmetry that holds only roughly (a gear's
+    /// teeth taken as a continuous axis) can turn a grasp on a tooth into
+    /// one over a gap. Returns how many were dropped.
+    pub fn retain_supported_cups(&mut self, radius_m: f64, tolerance_m: f64) -> usize {
+        let probes = cup_disc_probes(radius_m);
+        let before = self.grasps.len();
+        let tree = &self.tree;
+        self.grasps.retain(|g| probes.iter().all(|p| tree.has_within(&(g.model_from_grasp * p), tolerance_m)));
+        before - self.grasps.len()
+    }
+
     /// The expanded grasps.
     pub fn grasps(&self) -> &[Grasp] {
         &self.grasps
@@ -754,6 +774,9 @@ pub struct PickParams {
     /// Largest distance of the grasp point from the base origin; `None`:
     /// no reach limit.
     pub max_reach_m: Option<f64>,
+    /// Test that the surface under a suction cup shows in the measured
+    /// depth (when the scene has it).
+    pub surface_check: bool,
     /// The surface under a suction cup must show in the measured depth
     /// (when the scene has it): points of the cup's disc, projected into
     /// the frame, must have measured depth within this distance of where
@@ -776,6 +799,7 @@ impl Default for PickParams {
             clearance_cap_m: 0.03,
             wall_test_spacing_m: 0.005,
             max_reach_m: None,
+            surface_check: true,
             surface_tolerance_m: 0.0025,
             surface_share: 0.8,
         }
@@ -932,7 +956,7 @@ fn check_pose(
     if hits_wall {
         return Err(Rejection::WallCollision);
     }
-    if let (Some(df), GripperShape::Suction { radius_m, .. }) = (scene.depth, gripper.shape)
+    if let (Some(df), GripperShape::Suction { radius_m, .. }, true) = (scene.depth, gripper.shape, params.surface_check)
         && !surface_shows(df, camera_from_gripper, radius_m, params)
     {
         return Err(Rejection::NoSurface);
@@ -1185,21 +1209,29 @@ pub fn dominant_reason(r: &RejectionCounts) -> GraspHurdle {
     best.1
 }
 
+/// Points of a suction cup's disc (gripper frame, on the lip plane): its
+/// centre and rings of 4 and 8 at half and 0.9 of `radius_m`. The surface
+/// test on the depth and the simulator's judge probe the same points.
+pub fn cup_disc_probes(radius_m: f64) -> Vec<Point3<f64>> {
+    let mut probes = vec![Point3::origin()];
+    for (ring, count) in [(0.5, 4), (0.9, 8)] {
+        for k in 0..count {
+            let t = std::f64::consts::TAU * (k as f64 + 0.5 * ring) / count as f64;
+            probes.push(Point3::new(ring * radius_m * t.cos(), ring * radius_m * t.sin(), 0.0));
+        }
+    }
+    probes
+}
+
 /// Whether the measured depth shows a surface under a suction cup of
 /// `radius_m` at `camera_from_gripper`: its lip's centre and rings at half
 /// and 0.9 of the radius, projected into the frame, against the depth
 /// measured there (see [`PickParams::surface_tolerance_m`]).
 fn surface_shows(df: &DepthFrame, camera_from_gripper: &Rigid3, radius_m: f64, params: &PickParams) -> bool {
-    let mut probes = vec![(0.0, 0.0)];
-    for (ring, count) in [(0.5, 4), (0.9, 8)] {
-        for k in 0..count {
-            let t = std::f64::consts::TAU * (k as f64 + 0.5 * ring) / count as f64;
-            probes.push((ring * radius_m * t.cos(), ring * radius_m * t.sin()));
-        }
-    }
+    let probes = cup_disc_probes(radius_m);
     let (mut measured, mut agree) = (0usize, 0usize);
-    for (x, y) in &probes {
-        let q = camera_from_gripper * Point3::new(*x, *y, 0.0);
+    for p in &probes {
+        let q = camera_from_gripper * p;
         let Some(px) = df.intrinsics.project(&q) else { continue };
         let (u, v) = (px.x.round(), px.y.round());
         if u < 0.0 || v < 0.0 || u >= df.width() as f64 || v >= df.height() as f64 {
@@ -1696,6 +1728,26 @@ mod tests {
         corner[0] = 0.5;
         let missing = DepthFrame::try_new(k, corner).expect("depth");
         assert!(!surface_shows(&missing, &at(0.0, 0.5), 0.005, &params), "nothing measured");
+    }
+
+    #[test]
+    fn symmetric_copies_of_a_cup_off_the_surface_are_dropped() {
+        use crate::geometry::symmetry::ContinuousSymmetry;
+        // A 60 × 40 mm plate taken, wrongly, as symmetric about z: a cup at
+        // x = 20 mm turned by 90° would sit on the long edge.
+        let (pts, _) = samples(&block(), 20_000);
+        let g = Grasp::from_approach("top", "suction", Point3::new(0.02, 0.0, 0.01), -Vector3::z(), None, 1, None)
+            .expect("a valid grasp");
+        let axis = ContinuousSymmetry { axis: Vector3::z(), point: Point3::origin() };
+        let sym = Symmetries { continuous: vec![axis], discrete: Vec::new() };
+        let mut pick = PickModel::new(&[g], &sym, 12, ApproachLimits::default(), pts).expect("pick model");
+        assert_eq!(pick.grasps().len(), 12);
+        let dropped = pick.retain_supported_cups(0.008, 0.0015);
+        assert!(dropped > 0 && !pick.grasps().is_empty(), "dropped {dropped}");
+        for k in pick.grasps() {
+            let p = k.model_from_grasp.translation.vector;
+            assert!(p.x.abs() <= 0.03 - 0.007 && p.y.abs() <= 0.02 - 0.007, "{} at {p:?}", k.name);
+        }
     }
 
     #[test]

@@ -161,3 +161,14 @@ pub fn resolve_grasps(
         from: "automatic suction grasps".into(),
     })
 }
+
+/// A suction cup's copies over a part's symmetries keep only those whose
+/// disc lies on the part (see `PickModel::retain_supported_cups`).
+pub fn drop_unsupported_cups(pick: &mut zerobp_core::grasp::PickModel, gripper: &Gripper, what: &str) {
+    if let zerobp_core::grasp::GripperShape::Suction { radius_m, .. } = gripper.shape {
+        let dropped = pick.retain_supported_cups(radius_m, zerobp_pipeline::pick::CUP_SUPPORT_TOLERANCE_M);
+        if dropped > 0 {
+            tracing::debug!(part = %what, dropped, kept = pick.grasps().len(), "symmetric copies of cups off the surface dropped");
+        }
+    }
+}

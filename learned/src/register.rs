@@ -10,8 +10,8 @@ use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::registration::pac::DescriptorBlock;
 use zerobp_core::registration::pac::{
-    PacResult, RefineModel, Registrar, RegistrationError, cosine, directions, dot, patch_hypothesis, refine_hypotheses,
-    solve_pairs, top_pairs,
+    IcpStarts, PacResult, RefineModel, Registrar, RegistrationError, cosine, directions, dot, patch_hypothesis,
+    refine_hypotheses, solve_pairs, top_pairs,
 };
 use zerobp_core::registration::pyramid::{Pyramid, PyramidError, build_pyramid};
 use zerobp_core::rng::SplitMix64;
@@ -504,9 +504,16 @@ pub fn register_report(
     // ICP from the best distinct hypotheses; two-sided agreement picks the winner.
     let t4 = Instant::now();
     let refine = RefineModel { points: &model.points0, normals: &model.normals0, tree: &model.tree0 };
-    let (camera_from_centred, icp) =
-        refine_hypotheses(&scene0, &refine, &scored, model.voxel0_m, thr, d, params.icp_starts)
-            .ok_or(LearnedError::NoHypothesis)?;
+    let (camera_from_centred, icp) = refine_hypotheses(
+        &scene0,
+        &refine,
+        &scored,
+        model.voxel0_m,
+        thr,
+        d,
+        IcpStarts { coarse: params.icp_starts, fine: params.icp_starts },
+    )
+    .ok_or(LearnedError::NoHypothesis)?;
     timings.icp_s = t4.elapsed().as_secs_f64();
     let inliers = count(&camera_from_centred, thr);
     Ok(LearnedReport {

@@ -74,7 +74,9 @@ pub fn auto_suction(
     for &r in radii_m {
         let gripper = Gripper::try_suction("suction", r, length_m)?;
         let grasps = surface.suction_grasps(&gripper, params);
-        let expanded = expand_over_symmetries(&grasps, symmetries, DEFAULT_COVERAGE_STEPS);
+        let mut expanded = expand_over_symmetries(&grasps, symmetries, DEFAULT_COVERAGE_STEPS);
+        // A copy over a rough symmetry may sit off the surface.
+        expanded.retain(|g| surface.supports_cup(g, r, CUP_SUPPORT_TOLERANCE_M));
         let coverage = orientation_coverage(&expanded, max_tilt_rad, COVERAGE_DIRECTIONS);
         let trial = CupTrial { radius_m: r, grasps: grasps.len(), coverage };
         tried.push((gripper, grasps, trial));
@@ -90,6 +92,9 @@ pub fn auto_suction(
         None => AutoSuction { gripper: Gripper::default_suction(), grasps: Vec::new(), trials },
     })
 }
+
+/// A cup's disc lies on the surface when every probe is this close to it.
+pub const CUP_SUPPORT_TOLERANCE_M: f64 = 0.0015;
 
 /// Steps per continuous symmetry axis when counting coverage.
 const DEFAULT_COVERAGE_STEPS: usize = 12;
@@ -242,7 +247,7 @@ pub fn pick_in_frame(
             reason: NoPickReason::NoPose,
             hurdle: None,
             text: format!(
-                "no pose verified among {} regions ({found} registered, none scoring ≥ {})",
+                "no pose verified among {} regions ({registrations} registrations, {found} poses kept, none scoring ≥ {})",
                 segs.len(),
                 pick.min_score
             ),

@@ -261,8 +261,11 @@ pub struct PacParams {
     pub hypotheses: usize,
     /// Inlier distance of hypothesis verification, in voxels.
     pub inlier_voxels: f64,
-    /// Best distinct hypotheses refined by ICP.
+    /// Best distinct hypotheses refined by ICP (the coarse pass).
     pub icp_starts: usize,
+    /// Of those, the ones that agree best after the coarse pass get the
+    /// fine pass (`>= icp_starts`: all of them).
+    pub fine_starts: usize,
 }
 
 impl Default for PacParams {
@@ -276,6 +279,7 @@ impl Default for PacParams {
             hypotheses: 128,
             inlier_voxels: 1.5,
             icp_starts: 8,
+            fine_starts: 8,
         }
     }
 }
@@ -462,9 +466,16 @@ pub fn register(
     scored.sort_by_key(|s| std::cmp::Reverse(s.1));
 
     let refine = RefineModel { points: &m.points, normals: &m.normals, tree: &model.tree };
-    let (camera_from_centred, icp) =
-        refine_hypotheses(&scene.points, &refine, &scored, voxel, thr, model.diameter_m, params.icp_starts)
-            .ok_or(PacError::NoHypothesis)?;
+    let (camera_from_centred, icp) = refine_hypotheses(
+        &scene.points,
+        &refine,
+        &scored,
+        voxel,
+        thr,
+        model.diameter_m,
+        IcpStarts { coarse: params.icp_starts, fine: params.fine_starts },
+    )
+    .ok_or(PacError::NoHypothesis)?;
     let inliers_final = model.tree.count_within(&scene.points, &camera_from_centred.inverse(), thr);
     let camera_from_model =
         camera_from_centred * Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
@@ -540,6 +551,14 @@ pub struct RefineModel<'a> {
     pub tree: &'a KdTree3,
 }
 
+/// How many distinct hypotheses [`refine_hypotheses`] refines: all of
+/// `coarse` get the coarse ICP pass, the `fine` best of them the fine one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IcpStarts {
+    pub coarse: usize,
+    pub fine: usize,
+}
+
 /// ICP from the best few distinct hypotheses (`scored`: `camera_from_centred`
 /// with its inlier count, best first; a flipped or slid start can have
 /// nearly as many loose inliers as the right one). Each start gets a Huber
@@ -555,8 +574,9 @@ pub fn refine_hypotheses(
     voxel_m: f64,
     inlier_m: f64,
     diameter_m: f64,
-    icp_starts: usize,
+    starts: IcpStarts,
 ) -> Option<(Rigid3, Option<IcpReport>)> {
+    let IcpStarts { coarse: icp_starts, fine: fine_starts } = starts;
     let thr = inlier_m;
     let target = PlaneTarget::new(model.points, model.normals).ok()?;
     let icp_params = IcpParams { max_correspondence_m: 3.0 * thr, ..IcpParams::for_diameter(diameter_m) };
@@ -586,8 +606,13 @@ pub fn refine_hypotheses(
         }
         on_model * covered as f64 / facing.max(1) as f64
     };
-    let mut best: Option<(Rigid3, f64, Option<IcpReport>)> = None;
     let mut tried: Vec<Rigid3> = Vec::new();
+    // Coarse then fine: a Huber pass with wide correspondences pulls the
+    // whole part into its basin, the robust pass then settles it. Every
+    // start gets the coarse pass; only the `fine_starts` that agree best
+    // after it get the fine one (each in its original order, so that with
+    // `fine_starts >= icp_starts` this is exactly coarse + fine for all).
+    let mut coarse: Vec<(Rigid3, f64)> = Vec::new();
     for (h, _) in scored {
         if tried.len() >= icp_starts.max(1) {
             break;
@@ -599,14 +624,23 @@ pub fn refine_hypotheses(
             continue;
         }
         tried.push(*h);
-        // Coarse then fine: a Huber pass with wide correspondences pulls the
-        // whole part into its basin, the robust pass then settles it.
-        let coarse = icp_point_to_plane(scene_points, &target, &h.inverse(), &icp_coarse)
+        let c = icp_point_to_plane(scene_points, &target, &h.inverse(), &icp_coarse)
             .map(|r| r.target_from_source)
             .unwrap_or_else(|_| h.inverse());
-        let (pose, report) = match icp_point_to_plane(scene_points, &target, &coarse, &icp_params) {
+        // Only ranked when there is a choice to make.
+        let a = if fine_starts < icp_starts { agreement(&c.inverse()) } else { 0.0 };
+        coarse.push((c, a));
+    }
+    let mut order: Vec<usize> = (0..coarse.len()).collect();
+    order.sort_by(|&i, &j| coarse[j].1.total_cmp(&coarse[i].1).then(i.cmp(&j)));
+    order.truncate(fine_starts.max(1));
+    order.sort_unstable();
+    let mut best: Option<(Rigid3, f64, Option<IcpReport>)> = None;
+    for i in order {
+        let c = coarse[i].0;
+        let (pose, report) = match icp_point_to_plane(scene_points, &target, &c, &icp_params) {
             Ok(r) => (r.target_from_source.inverse(), Some(r)),
-            Err(_) => (coarse.inverse(), None),
+            Err(_) => (c.inverse(), None),
         };
         let a = agreement(&pose);
         if best.as_ref().is_none_or(|b| a > b.1) {

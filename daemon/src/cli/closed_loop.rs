@@ -210,7 +210,10 @@ pub fn run_cell(
                         _ => {
                             let why = match (v.target, v.in_contact, v.rejected) {
                                 (None, _, _) => "wrong pose".to_string(),
-                                (_, false, _) => "not touching the part".to_string(),
+                                (_, false, _) => {
+                                    "not on the part (the cup's disc or the jaw's centre off its true surface)"
+                                        .to_string()
+                                }
                                 (_, _, Some(r)) => format!("{r:?} in the true scene"),
                                 _ => "judged bad".to_string(),
                             };

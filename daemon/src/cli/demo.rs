@@ -66,6 +66,10 @@ pub struct DemoArgs {
     /// full-frame cycle) instead of pick-first.
     #[arg(long, requires = "closed_loop")]
     full_frame: bool,
+    /// Closed loop: do not test that a suction cup's surface shows in the
+    /// measured depth (`[pick] surface_check = false`).
+    #[arg(long, requires = "closed_loop")]
+    no_surface_check: bool,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -106,7 +110,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             },
             ..zerobp_pipeline::PipelineParams::default()
         };
-        let settings = zerobp_pipeline::PickSettings::default();
+        let mut settings = zerobp_pipeline::PickSettings::default();
+        settings.params.surface_check = !a.no_surface_check;
         let loaded = crate::serve::worker::load_part(&store, &name, "suction", &params, None)?;
         let cell = crate::cli::closed_loop::CellArgs {
             count: [lo, hi],

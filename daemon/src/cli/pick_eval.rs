@@ -184,7 +184,8 @@ pub fn run(a: &PickEvalArgs) -> Result<()> {
         .with_context(|| format!("grasps of {}", o.mesh_path.display()))?;
         let (gripper, grasps, approach, steps, source) = (g.gripper, g.grasps, g.approach, g.continuous_steps, g.from);
         tracing::info!(obj_id, grasps = grasps.len(), gripper = ?gripper.shape, symmetries = %o.symmetries.summary(), "{source}");
-        let pick = PickModel::new(&grasps, &o.symmetries, steps, approach, samples.points.clone())?;
+        let mut pick = PickModel::new(&grasps, &o.symmetries, steps, approach, samples.points.clone())?;
+        crate::parts::drop_unsupported_cups(&mut pick, &gripper, &o.mesh_path.display().to_string());
         let obstacle_points = samples.points.iter().step_by(4).copied().collect();
         parts.insert(*obj_id, Part { pick, gripper, obstacle_points, approach });
     }
@@ -318,7 +319,7 @@ pub fn run(a: &PickEvalArgs) -> Result<()> {
     for (name, t) in [("estimated", &report.estimated), ("ground truth", &report.ground_truth_poses)] {
         let rejected: Vec<String> = t.gt_rejected.iter().map(|(k, v)| format!("{k} {v}")).collect();
         println!(
-            "{name}: {} of {} picks touch the true surface (TCP within 3 mm); GT re-check failures: {}",
+            "{name}: {} of {} picks touch the true surface (within 3 mm: a jaw's centre, every probe of a cup's disc); GT re-check failures: {}",
             t.in_contact,
             t.picks,
             if rejected.is_empty() { "none".into() } else { rejected.join(", ") }

@@ -230,6 +230,10 @@ pub struct PickConfig {
     /// Poses scoring below this are not picked (0..1).
     #[serde(default = "default_min_score")]
     pub min_score: f64,
+    /// A suction cup's surface must show in the measured depth where the
+    /// pose puts it (within 2.5 mm over the cup's disc); false: not tested.
+    #[serde(default = "default_true")]
+    pub surface_check: bool,
 }
 
 impl Default for PickConfig {
@@ -239,6 +243,7 @@ impl Default for PickConfig {
             gripper: default_gripper(),
             max_reach_mm: None,
             min_score: default_min_score(),
+            surface_check: true,
         }
     }
 }
@@ -246,6 +251,10 @@ impl Default for PickConfig {
 fn default_gripper() -> String {
     "suction".into()
 }
+fn default_true() -> bool {
+    true
+}
+
 fn default_min_score() -> f64 {
     0.2
 }

@@ -126,6 +126,7 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
             params: zerobp_core::grasp::PickParams {
                 strategy: cfg.pick.strategy.strategy(),
                 max_reach_m: cfg.pick.max_reach_mm.map(|r| r / zerobp_core::geometry::transform::MM_PER_M),
+                surface_check: cfg.pick.surface_check,
                 ..Default::default()
             },
             min_score: cfg.pick.min_score,

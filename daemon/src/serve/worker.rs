@@ -220,9 +220,10 @@ impl Loader {
                 grasp_file_path(&source).display()
             );
         }
-        let pick =
+        let mut pick =
             PickModel::new(&g.grasps, &body.symmetries, g.continuous_steps, g.approach, body.samples.points.clone())
                 .with_context(|| format!("grasps of '{name}'"))?;
+        crate::parts::drop_unsupported_cups(&mut pick, &g.gripper, name);
         let part = part_from_body(&body, &self.params, self.graphs.as_ref(), name)?;
         tracing::info!(part_id, model = %name, backend = part.backend_name(), grasps = pick.grasps().len(), "loaded ({})", g.from);
         Ok(PickablePart { part, pick: BTreeMap::from([(0, pick)]), gripper: g.gripper })
