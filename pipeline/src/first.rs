@@ -26,17 +26,15 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 use zerobp_core::frame::bin::BinBox;
 use zerobp_core::frame::depth::DepthFrame;
-use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
-use zerobp_core::frame::verify::suppress_duplicates;
+use zerobp_core::frame::segment::Segment;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{
     GraspHurdle, NoPick as GraspNoPick, PickChoice, PickScene, PoseCandidate, RejectionCounts, choose_grasp,
     dominant_reason, rank_bound,
 };
 
-use crate::frame::min_segment_pixels;
 use crate::params::PipelineParams;
-use crate::passes::{Candidate, components, explained, par_map, register_pixels};
+use crate::passes::{Candidate, explained, kept, par_map, register_pixels, remainders_of, split_pieces};
 use crate::pick::{PickSettings, PickablePart};
 
 /// Settings of the pick-first cycle.
@@ -253,17 +251,8 @@ pub fn pick_first(
             match r {
                 Some((pose, score)) if score >= sp.failed_score || wt.derived => {
                     if score >= sp.believable_score {
-                        // What the pose leaves of its own segment.
-                        let e = explained(df, &wt.seg.pixels, &model.tree, &pose, explain_tol);
-                        let n_explained = e.iter().filter(|&&x| x).count();
-                        let rest: Vec<u32> =
-                            wt.seg.pixels.iter().zip(&e).filter(|&(_, &x)| !x).map(|(&p, _)| p).collect();
-                        for c in components(&rest, df.width()) {
-                            if c.len() as f64 >= sp.remainder_share * n_explained as f64
-                                && c.len() >= sp.remainder_min_pixels
-                            {
-                                queue.push(derived(df, c, bin, model.diameter_m, pf));
-                            }
+                        for c in remainders_of(df, &wt.seg.pixels, &pose, model, params) {
+                            queue.push(derived(df, c, bin, model.diameter_m, pf));
                         }
                     }
                     fresh.push((pose, score));
@@ -271,21 +260,8 @@ pub fn pick_first(
                 _ if wt.derived => {}
                 _ => {
                     // No believable pose: it may join several parts.
-                    let seg_params = SegmentParams {
-                        min_pixels: min_segment_pixels(
-                            df,
-                            model.diameter_m,
-                            wt.seg.mean_depth_m,
-                            params.segment.min_pixels,
-                            params.budget.min_segment_frac,
-                        ),
-                        ..params.segment
-                    };
-                    let pieces = split_by_boundaries(df, &wt.seg.pixels, &seg_params);
-                    if pieces.len() >= 2 {
-                        for piece in pieces.into_iter().take(sp.pieces_per_split) {
-                            queue.push(derived(df, piece.pixels, bin, model.diameter_m, pf));
-                        }
+                    for piece in split_pieces(df, &wt.seg, model, params) {
+                        queue.push(derived(df, piece, bin, model.diameter_m, pf));
                     }
                 }
             }
@@ -360,17 +336,6 @@ fn derived(df: &DepthFrame, pixels: Vec<u32>, bin: &BinBox, diameter_m: f64, p: 
     let seg = Segment::from_pixels(df, pixels);
     let prior = segment_priors(df, std::slice::from_ref(&seg), bin, diameter_m, p)[0];
     Waiting { seg, prior, derived: true }
-}
-
-/// Indices of `poses` that survive duplicate suppression.
-fn kept(poses: &[(Rigid3, f64)], model: &crate::PartModel, params: &PipelineParams) -> Vec<usize> {
-    suppress_duplicates(
-        poses,
-        params.verify.duplicate_translation_frac * model.diameter_m,
-        params.verify.duplicate_rotation_rad,
-        !model.symmetries.continuous.is_empty(),
-        &model.symmetries.discrete,
-    )
 }
 
 fn add(total: &mut RejectionCounts, r: &RejectionCounts) {

@@ -201,6 +201,63 @@ pub fn union_sorted(lists: &[&[u32]]) -> Vec<u32> {
     all
 }
 
+/// What a pose leaves of its own segment's `pixels`: the connected pieces
+/// the pose does not explain, each of at least `remainder_share` of the
+/// pixels it explains and `remainder_min_pixels`.
+pub(crate) fn remainders_of(
+    df: &DepthFrame,
+    pixels: &[u32],
+    pose: &Rigid3,
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Vec<Vec<u32>> {
+    let sp = &params.second_pass;
+    let e = explained(df, pixels, &model.tree, pose, sp.explain_tol_frac * model.diameter_m);
+    let n_explained = e.iter().filter(|&&x| x).count();
+    let rest: Vec<u32> = pixels.iter().zip(&e).filter(|&(_, &x)| !x).map(|(&p, _)| p).collect();
+    components(&rest, df.width())
+        .into_iter()
+        .filter(|c| c.len() as f64 >= sp.remainder_share * n_explained as f64 && c.len() >= sp.remainder_min_pixels)
+        .collect()
+}
+
+/// A segment no pose explains, split where its boundaries are mostly
+/// concave: its `pieces_per_split` largest pieces, or none when it does
+/// not split.
+pub(crate) fn split_pieces(
+    df: &DepthFrame,
+    seg: &Segment,
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Vec<Vec<u32>> {
+    let seg_params = SegmentParams {
+        min_pixels: min_segment_pixels(
+            df,
+            model.diameter_m,
+            seg.mean_depth_m,
+            params.segment.min_pixels,
+            params.budget.min_segment_frac,
+        ),
+        ..params.segment
+    };
+    let pieces = split_by_boundaries(df, &seg.pixels, &seg_params);
+    if pieces.len() < 2 {
+        return Vec::new();
+    }
+    pieces.into_iter().take(params.second_pass.pieces_per_split).map(|p| p.pixels).collect()
+}
+
+/// Indices of `poses` that survive duplicate suppression (symmetry-aware).
+pub(crate) fn kept(poses: &[(Rigid3, f64)], model: &PartModel, params: &PipelineParams) -> Vec<usize> {
+    suppress_duplicates(
+        poses,
+        params.verify.duplicate_translation_frac * model.diameter_m,
+        params.verify.duplicate_rotation_rad,
+        !model.symmetries.continuous.is_empty(),
+        &model.symmetries.discrete,
+    )
+}
+
 /// Registers the frame's segments to `model` in two passes (see the module
 /// documentation), verifies each pose against the depth and drops
 /// duplicates.
@@ -263,16 +320,7 @@ pub fn register_segments(
                 merged[i].push(j);
             }
         }
-        // What the pose leaves of its own segment, in connected pieces of at
-        // least a share of the pixels the pose explains.
-        let e = explained(df, first[i], &model.tree, &pose, tol);
-        let n_explained = e.iter().filter(|&&x| x).count();
-        let rest: Vec<u32> = first[i].iter().zip(&e).filter(|&(_, &x)| !x).map(|(&p, _)| p).collect();
-        for c in components(&rest, df.width()) {
-            if c.len() as f64 >= sp.remainder_share * n_explained as f64 && c.len() >= sp.remainder_min_pixels {
-                remainders.push(c);
-            }
-        }
+        remainders.extend(remainders_of(df, first[i], &pose, model, params));
     }
     // A segment no pose explains (its own registration failed
     // verification) may join several parts: split at its boundaries, while
@@ -287,20 +335,7 @@ pub fn register_segments(
         if fragment_of[i].is_some() || poses[i].is_some_and(|p| p.1 >= sp.failed_score) {
             continue;
         }
-        let seg_params = SegmentParams {
-            min_pixels: min_segment_pixels(
-                df,
-                model.diameter_m,
-                segs[i].mean_depth_m,
-                params.segment.min_pixels,
-                budget.min_segment_frac,
-            ),
-            ..params.segment
-        };
-        let pieces = split_by_boundaries(df, first[i], &seg_params);
-        if pieces.len() >= 2 {
-            splits.extend(pieces.into_iter().take(sp.pieces_per_split).map(|p| p.pixels));
-        }
+        splits.extend(split_pieces(df, &segs[i], model, params));
     }
     // Each merge competes with the pose it grew from; remainders are new.
     let mut second: Vec<(Option<usize>, Vec<u32>)> = Vec::new();
@@ -344,13 +379,7 @@ pub fn register_segments(
         "registration passes"
     );
     let poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
-    let keep = suppress_duplicates(
-        &poses,
-        params.verify.duplicate_translation_frac * model.diameter_m,
-        params.verify.duplicate_rotation_rad,
-        !model.symmetries.continuous.is_empty(),
-        &model.symmetries.discrete,
-    );
+    let keep = kept(&poses, model, params);
     let mut candidates: Vec<Candidate> =
         keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
     candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
