@@ -38,6 +38,6 @@ mod testkit;
 
 pub use frame::{min_segment_pixels, segment_frame};
 pub use params::PipelineParams;
-pub use part::{Backend, PartError, PartModel, PreparedPart};
+pub use part::{Backend, PartError, PartModel, PickSettings, PickablePart, PreparedPart};
 pub use passes::{Candidate, Registered, register_segments};
-pub use pick::{CycleFrame, FramePick, NoPick, PickSettings, PickablePart, Stage, pick_in_frame};
+pub use pick::{CycleFrame, FramePick, NoPick, Stage, pick_in_frame};

@@ -30,7 +30,7 @@ pub struct PipelineParams {
     pub twins: Twins,
     /// Verification and duplicate suppression.
     pub verify: Verify,
-    pub pick_first: crate::first::PickFirst,
+    pub pick_first: PickFirst,
 }
 
 /// How many registrations a frame gets.
@@ -183,6 +183,42 @@ pub struct Verify {
 impl Default for Verify {
     fn default() -> Self {
         Self { tol_frac: 0.02, tol_min_m: 0.002, duplicate_translation_frac: 0.1, duplicate_rotation_rad: 0.5 }
+    }
+}
+
+/// Settings of the pick-first cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PickFirst {
+    /// Register in pickability order and stop at the bound (true), or
+    /// register every segment first (false: the full-frame cycle).
+    pub enabled: bool,
+    /// Segments registered between two bound checks (fixed, so that the
+    /// result does not depend on the thread count).
+    pub wave: usize,
+    /// A grasp point may lie this far above a segment's highest measured
+    /// point (pose error, the cup's first contact).
+    pub height_allowance_m: f64,
+    /// Weights of the prior: height over the floor (per bin depth),
+    /// exposed share of the outline, size (per the part's expected pixels,
+    /// capped at 1), distance to the walls (per part diameter, capped at 1).
+    pub prior_height: f64,
+    pub prior_exposure: f64,
+    pub prior_size: f64,
+    pub prior_walls: f64,
+}
+
+impl Default for PickFirst {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            wave: 2,
+            height_allowance_m: 0.005,
+            prior_height: 1.0,
+            prior_exposure: 0.5,
+            prior_size: 0.25,
+            prior_walls: 0.25,
+        }
     }
 }
 

@@ -1,7 +1,10 @@
 //! A part ready for registration: its surface at two resolutions, its
 //! symmetries and near-symmetric twins, and the one registration backend
-//! chosen for it when it was loaded.
+//! chosen for it when it was loaded; and a part ready for a cycle: that,
+//! its grasps and its gripper ([`PickablePart`]), and how grasps are chosen
+//! ([`PickSettings`]).
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use nalgebra::{Point3, Vector3};
@@ -10,6 +13,7 @@ use zerobp_core::geometry::mesh::TriMesh;
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns};
 use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::grasp::{Gripper, PickModel, PickParams};
 use zerobp_core::registration::pac::{
     DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, PacResult, Precomputed, Registrar,
     RegistrationError, fpfh_cache_version,
@@ -230,4 +234,26 @@ pub fn near_symmetries(mesh: &TriMesh, exact: &Symmetries, twins: &Twins) -> Vec
         }
     }
     out
+}
+/// A part ready for a cycle: its registration model, grasps and gripper.
+#[derive(Debug)]
+pub struct PickablePart {
+    pub part: PartModel,
+    /// The grasp model under key 0 (the shape `choose_grasp` takes).
+    pub pick: BTreeMap<u32, PickModel>,
+    pub gripper: Gripper,
+}
+
+/// How grasps are chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PickSettings {
+    pub params: PickParams,
+    /// Candidates scoring below this are never picked.
+    pub min_score: f64,
+}
+
+impl Default for PickSettings {
+    fn default() -> Self {
+        Self { params: PickParams::default(), min_score: 0.2 }
+    }
 }

@@ -1,8 +1,6 @@
 //! One frame to one pick: bin → segments → registered, verified candidates
 //! → the best pickable grasp in the robot base frame, or a NoPick reason.
 
-use std::collections::BTreeMap;
-
 use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::bin::{BinDetection, BinPrior};
 use zerobp_core::frame::depth::DepthFrame;
@@ -10,15 +8,15 @@ use zerobp_core::geometry::cloud::voxel_subsample;
 use zerobp_core::geometry::symmetry::Symmetries;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{
-    AutoGraspParams, Grasp, GraspHurdle, GraspSurface, Gripper, PickChoice, PickModel, PickParams, PickScene,
-    PoseCandidate, choose_grasp, expand_over_symmetries, orientation_coverage,
+    AutoGraspParams, Grasp, GraspHurdle, GraspSurface, Gripper, PickChoice, PickScene, PoseCandidate, choose_grasp,
+    expand_over_symmetries, orientation_coverage,
 };
 use zerobp_protocol::NoPickReason;
 
 use crate::first::pick_first;
 use crate::frame::segment_frame;
 use crate::params::PipelineParams;
-use crate::part::PartModel;
+use crate::part::{PickSettings, PickablePart};
 use crate::passes::{Candidate, register_segments};
 
 /// The standard cup radii tried for automatic suction grasps, largest first.
@@ -98,29 +96,6 @@ pub const CUP_SUPPORT_TOLERANCE_M: f64 = 0.0015;
 
 /// Steps per continuous symmetry axis when counting coverage.
 const DEFAULT_COVERAGE_STEPS: usize = 12;
-
-/// A part ready for a cycle: its registration model, grasps and gripper.
-#[derive(Debug)]
-pub struct PickablePart {
-    pub part: PartModel,
-    /// The grasp model under key 0 (the shape `choose_grasp` takes).
-    pub pick: BTreeMap<u32, PickModel>,
-    pub gripper: Gripper,
-}
-
-/// How grasps are chosen.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PickSettings {
-    pub params: PickParams,
-    /// Candidates scoring below this are never picked.
-    pub min_score: f64,
-}
-
-impl Default for PickSettings {
-    fn default() -> Self {
-        Self { params: PickParams::default(), min_score: 0.2 }
-    }
-}
 
 /// Where a cycle's time went, as the caller's clock saw it at each
 /// boundary: the pipeline reads no clock, it reports the stage it finished.

@@ -104,9 +104,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     if a.closed_loop {
         let params = zerobp_pipeline::PipelineParams {
             budget: crate::serve::worker::serving_budget(crate::serve::config::CycleConfig::default().max_instances),
-            pick_first: zerobp_pipeline::first::PickFirst {
+            pick_first: zerobp_pipeline::params::PickFirst {
                 enabled: !a.full_frame,
-                ..zerobp_pipeline::first::PickFirst::default()
+                ..zerobp_pipeline::params::PickFirst::default()
             },
             ..zerobp_pipeline::PipelineParams::default()
         };
