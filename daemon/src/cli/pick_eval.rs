@@ -69,6 +69,10 @@ pub struct PickEvalArgs {
     /// Pick order among feasible grasps.
     #[arg(long, value_enum, default_value = "weighted")]
     strategy: Strategy,
+    /// With --strategy weighted: the weights HEIGHT,SCORE,CLEARANCE,PRIORITY
+    /// instead of the default ones (an experiment on the tuning suite).
+    #[arg(long, value_name = "H,S,C,P")]
+    weights: Option<String>,
     /// Gripper: a [[gripper]] name of the parts' grasp files, or "suction"
     /// for the built-in cup sized by --suction-radius-mm/--suction-length-mm.
     #[arg(long, default_value = "suction")]
@@ -204,7 +208,19 @@ pub fn run(a: &PickEvalArgs) -> Result<()> {
             Strategy::HighestPart => PickStrategy::HighestPart,
             Strategy::HighestGrasp => PickStrategy::HighestGrasp,
             Strategy::BestScore => PickStrategy::BestScore,
-            Strategy::Weighted => PickStrategy::Weighted { height: 0.5, score: 1.0, clearance: 0.25, priority: 0.02 },
+            Strategy::Weighted => match &a.weights {
+                None => PickParams::default().strategy,
+                Some(w) => {
+                    let v: Vec<f64> = w
+                        .split(',')
+                        .map(|x| x.trim().parse::<f64>())
+                        .collect::<Result<_, _>>()
+                        .ok()
+                        .filter(|v: &Vec<f64>| v.len() == 4 && v.iter().all(|x| x.is_finite()))
+                        .with_context(|| format!("--weights {w}: expected four numbers H,S,C,P"))?;
+                    PickStrategy::Weighted { height: v[0], score: v[1], clearance: v[2], priority: v[3] }
+                }
+            },
         },
         ..PickParams::default()
     };
