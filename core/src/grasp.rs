@@ -478,7 +478,7 @@ impl<'a> GraspSurface<'a> {
     /// every point of its disc ([`cup_disc_probes`]) within `tolerance_m`
     /// of a sample.
     pub fn supports_cup(&self, grasp: &Grasp, radius_m: f64, tolerance_m: f64) -> bool {
-        cup_disc_probes(radius_m).iter().all(|p| self.tree.has_within(&(grasp.model_from_grasp * p), tolerance_m))
+        cup_on_surface(&self.tree, grasp, radius_m, tolerance_m)
     }
 
     /// [`default_suction_grasps`] for `gripper` (`params.seeds` is the
@@ -713,10 +713,9 @@ impl PickModel {
     /// teeth taken as a continuous axis) can turn a grasp on a tooth into
     /// one over a gap. Returns how many were dropped.
     pub fn retain_supported_cups(&mut self, radius_m: f64, tolerance_m: f64) -> usize {
-        let probes = cup_disc_probes(radius_m);
         let before = self.grasps.len();
         let tree = &self.tree;
-        self.grasps.retain(|g| probes.iter().all(|p| tree.has_within(&(g.model_from_grasp * p), tolerance_m)));
+        self.grasps.retain(|g| cup_on_surface(tree, g, radius_m, tolerance_m));
         before - self.grasps.len()
     }
 
@@ -866,6 +865,18 @@ pub enum Rejection {
     NoSurface,
     /// An obstacle point lies inside the swept gripper.
     SceneCollision,
+}
+
+impl std::ops::AddAssign for RejectionCounts {
+    fn add_assign(&mut self, r: Self) {
+        self.no_grasps += r.no_grasps;
+        self.outside_bin += r.outside_bin;
+        self.too_tilted += r.too_tilted;
+        self.out_of_reach += r.out_of_reach;
+        self.wall_collision += r.wall_collision;
+        self.no_surface += r.no_surface;
+        self.scene_collision += r.scene_collision;
+    }
 }
 
 impl RejectionCounts {
@@ -1221,6 +1232,12 @@ pub fn cup_disc_probes(radius_m: f64) -> Vec<Point3<f64>> {
         }
     }
     probes
+}
+
+/// Whether every probe of a cup's disc at `grasp` lies within `tolerance_m`
+/// of a surface sample of `tree` (model frame).
+fn cup_on_surface(tree: &KdTree3, grasp: &Grasp, radius_m: f64, tolerance_m: f64) -> bool {
+    cup_disc_probes(radius_m).iter().all(|p| tree.has_within(&(grasp.model_from_grasp * p), tolerance_m))
 }
 
 /// Whether the measured depth shows a surface under a suction cup of

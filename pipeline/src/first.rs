@@ -62,14 +62,29 @@ pub fn segment_priors(
     diameter_m: f64,
     p: &PickFirst,
 ) -> Vec<SegmentPrior> {
-    let (w, h) = (df.width() as usize, df.height() as usize);
-    let mut label = vec![u32::MAX; w * h];
-    for (k, s) in segs.iter().enumerate() {
-        for &i in &s.pixels {
-            label[i as usize] = k as u32;
+    let label = Labels::of(df, segs);
+    segs.iter().enumerate().map(|(k, s)| prior_of(df, s, k as u32, &label.map, bin, diameter_m, p)).collect()
+}
+
+/// Each pixel's segment (`u32::MAX`: none), and the next free label: a
+/// piece split off later gets a label of its own over its pixels, so the
+/// outline test of its prior sees where it ends (the pieces it came from
+/// have their priors already).
+struct Labels {
+    map: Vec<u32>,
+    next: u32,
+}
+
+impl Labels {
+    fn of(df: &DepthFrame, segs: &[Segment]) -> Self {
+        let mut map = vec![u32::MAX; df.width() as usize * df.height() as usize];
+        for (k, s) in segs.iter().enumerate() {
+            for &i in &s.pixels {
+                map[i as usize] = k as u32;
+            }
         }
+        Self { map, next: segs.len() as u32 }
     }
-    segs.iter().enumerate().map(|(k, s)| prior_of(df, s, k as u32, &label, bin, diameter_m, p)).collect()
 }
 
 fn prior_of(
@@ -168,9 +183,16 @@ pub fn pick_first(
     let sp = &params.second_pass;
     let budget = params.budget.max_instances + params.budget.max_second_pass;
     let threads = if model.registrar.concurrent() { params.budget.threads } else { 1 };
-    let priors = segment_priors(df, segs, bin, model.diameter_m, pf);
-    let mut queue: Vec<Waiting> =
-        segs.iter().zip(priors).map(|(s, prior)| Waiting { seg: s.clone(), prior, derived: false }).collect();
+    let mut labels = Labels::of(df, segs);
+    let mut queue: Vec<Waiting> = segs
+        .iter()
+        .enumerate()
+        .map(|(k, s)| Waiting {
+            seg: s.clone(),
+            prior: prior_of(df, s, k as u32, &labels.map, bin, model.diameter_m, pf),
+            derived: false,
+        })
+        .collect();
     let explain_tol = sp.explain_tol_frac * model.diameter_m;
     let mut poses: Vec<(Rigid3, f64)> = Vec::new();
     // The best pick so far, with the pose it grasps.
@@ -184,10 +206,13 @@ pub fn pick_first(
         let believable: Vec<Rigid3> = poses.iter().filter(|p| p.1 >= sp.believable_score).map(|p| p.0).collect();
         let before = queue.len();
         queue.retain(|wt| {
-            !believable.iter().any(|pose| {
-                let probe: Vec<u32> = wt.seg.pixels.iter().step_by(sp.fragment_probe_stride.max(1)).copied().collect();
-                share(&explained(df, &probe, &model.tree, pose, explain_tol)) >= sp.fragment_share
-            })
+            if believable.is_empty() {
+                return true;
+            }
+            let probe: Vec<u32> = wt.seg.pixels.iter().step_by(sp.fragment_probe_stride.max(1)).copied().collect();
+            !believable
+                .iter()
+                .any(|pose| share(&explained(df, &probe, &model.tree, pose, explain_tol)) >= sp.fragment_share)
         });
         fragments += before - queue.len();
         if queue.is_empty() {
@@ -215,7 +240,7 @@ pub fn pick_first(
                 Some((pose, score)) if score >= sp.failed_score || wt.derived => {
                     if score >= sp.believable_score {
                         for c in remainders_of(df, &wt.seg.pixels, &pose, model, params) {
-                            queue.push(derived(df, c, bin, model.diameter_m, pf));
+                            queue.push(derived(df, c, &mut labels, bin, model.diameter_m, pf));
                         }
                     }
                     fresh.push((pose, score));
@@ -224,7 +249,7 @@ pub fn pick_first(
                 _ => {
                     // No believable pose: it may join several parts.
                     for piece in split_pieces(df, &wt.seg, model, params) {
-                        queue.push(derived(df, piece, bin, model.diameter_m, pf));
+                        queue.push(derived(df, piece, &mut labels, bin, model.diameter_m, pf));
                     }
                 }
             }
@@ -245,7 +270,7 @@ pub fn pick_first(
         match choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params) {
             Ok(c) => {
                 considered += c.considered;
-                add(&mut rejections, &c.rejections);
+                rejections += c.rejections;
                 if best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
                     let k = new[c.candidate];
                     best = Some((c, Candidate { camera_from_model: k.camera_from_model, score: k.score }));
@@ -253,7 +278,7 @@ pub fn pick_first(
             }
             Err(np) => {
                 considered += np.considered;
-                add(&mut rejections, &np.rejections);
+                rejections += np.rejections;
             }
         }
     }
@@ -295,20 +320,22 @@ fn share(flags: &[bool]) -> f64 {
 }
 
 /// A piece of a split or a remainder, with its own prior.
-fn derived(df: &DepthFrame, pixels: Vec<u32>, bin: &BinBox, diameter_m: f64, p: &PickFirst) -> Waiting {
+fn derived(
+    df: &DepthFrame,
+    pixels: Vec<u32>,
+    labels: &mut Labels,
+    bin: &BinBox,
+    diameter_m: f64,
+    p: &PickFirst,
+) -> Waiting {
     let seg = Segment::from_pixels(df, pixels);
-    let prior = segment_priors(df, std::slice::from_ref(&seg), bin, diameter_m, p)[0];
+    let k = labels.next;
+    labels.next += 1;
+    for &i in &seg.pixels {
+        labels.map[i as usize] = k;
+    }
+    let prior = prior_of(df, &seg, k, &labels.map, bin, diameter_m, p);
     Waiting { seg, prior, derived: true }
-}
-
-fn add(total: &mut RejectionCounts, r: &RejectionCounts) {
-    total.no_grasps += r.no_grasps;
-    total.outside_bin += r.outside_bin;
-    total.too_tilted += r.too_tilted;
-    total.out_of_reach += r.out_of_reach;
-    total.wall_collision += r.wall_collision;
-    total.no_surface += r.no_surface;
-    total.scene_collision += r.scene_collision;
 }
 
 #[cfg(test)]

@@ -620,7 +620,8 @@ struct GraspsReport {
     approach: ApproachReport,
     continuous_steps: usize,
     grasps: Vec<GraspRow>,
-    /// The grasps with their copies over the part's symmetries.
+    /// The grasps with their copies over the part's symmetries, less the
+    /// cups off the surface (as the daemon serves them).
     expanded_grasps: usize,
     /// The fraction of part orientations with a grasp within the tilt limit
     /// of straight down.
@@ -673,7 +674,7 @@ struct GraspRow {
 }
 
 fn grasps(a: GraspsArgs) -> Result<()> {
-    use zerobp_core::grasp::{ApproachLimits, GripperShape, expand_over_symmetries, orientation_coverage};
+    use zerobp_core::grasp::{ApproachLimits, GripperShape, PickModel, orientation_coverage};
     let max_tilt_deg = a.max_tilt_deg.unwrap_or(ApproachLimits::default().max_tilt_rad.to_degrees());
     if !(max_tilt_deg.is_finite() && max_tilt_deg > 0.0 && max_tilt_deg <= 180.0) {
         bail!("--max-tilt-deg must be in (0, 180], got {max_tilt_deg}");
@@ -699,8 +700,18 @@ fn grasps(a: GraspsArgs) -> Result<()> {
             g.approach.max_tilt_rad.to_degrees()
         );
     }
-    let expanded = expand_over_symmetries(&g.grasps, &part.body.symmetries, g.continuous_steps);
-    let coverage = orientation_coverage(&expanded, g.approach.max_tilt_rad, 500);
+    // Expanded over the symmetries and thinned as the daemon serves them.
+    let mut pick = PickModel::new(
+        &g.grasps,
+        &part.body.symmetries,
+        g.continuous_steps,
+        g.approach,
+        part.body.samples.points.clone(),
+    )
+    .with_context(|| format!("grasps of {}", part.name))?;
+    crate::parts::drop_unsupported_cups(&mut pick, &g.gripper, &part.name);
+    let expanded = pick.grasps();
+    let coverage = orientation_coverage(expanded, g.approach.max_tilt_rad, 500);
     let mm = |v: f64| v * 1000.0;
     let gripper = match g.gripper.shape {
         GripperShape::Suction { radius_m, length_m } => GripperReport {
