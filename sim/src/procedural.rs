@@ -9,6 +9,12 @@
 //! for rings, so washers and bushings interlock as in a real pile); exact
 //! holes and teeth stay in the rendered mesh. The shared ITODD and Siléane
 //! parts are never generated here: they are the test set.
+//!
+//! A second set of families — tube fittings, bent zigzag strips, eye bolts,
+//! connector shells on a flange, D-flatted shafts — is held out of training
+//! ([`Family::HELD_OUT`]): [`generate`] never draws them, so the validation
+//! suite (`zerobp synth --suite val`) holds shapes that neither the network
+//! nor any tuning has seen.
 
 use std::f64::consts::TAU;
 
@@ -31,6 +37,17 @@ pub enum Family {
     Bushing,
     Flange,
     Composite,
+    /// Held out: a tube with a branch (tee) or a bend (elbow).
+    TubeFitting,
+    /// Held out: a strip bent up and down two to four times.
+    Zigzag,
+    /// Held out: a ring standing on a round shank.
+    EyeBolt,
+    /// Held out: a trapezoidal shell on a flange with two mounting holes.
+    Connector,
+    /// Held out: a shaft with a flat along part of its length — nearly, not
+    /// exactly, symmetric about its axis.
+    DShaft,
 }
 
 impl Family {
@@ -46,6 +63,10 @@ impl Family {
         Family::Flange,
         Family::Composite,
     ];
+
+    /// Families never generated for training: the validation suite's.
+    pub const HELD_OUT: [Family; 5] =
+        [Family::TubeFitting, Family::Zigzag, Family::EyeBolt, Family::Connector, Family::DShaft];
 }
 
 /// A generated part: its mesh (model frame, metres) and convex pieces
@@ -244,6 +265,61 @@ fn pose(t: [f64; 3], axis_angle: [f64; 3]) -> Rigid3 {
     Rigid3::new(Vector3::from(t), Vector3::from(axis_angle))
 }
 
+/// A box of half-extents `h` centred at the origin, one convex piece.
+fn cuboid(h: [f64; 3]) -> Builder {
+    let mut b = Builder::default();
+    let corner = |k: usize| {
+        Point3::new(
+            if k & 1 == 0 { -h[0] } else { h[0] },
+            if k & 2 == 0 { -h[1] } else { h[1] },
+            if k & 4 == 0 { -h[2] } else { h[2] },
+        )
+    };
+    let v: Vec<u32> = (0..8).map(|k| b.vertex(corner(k))).collect();
+    // Each face: the four corners whose bit `axis` is `side`, in a cycle,
+    // turned so that the winding faces outward.
+    for axis in 0..3 {
+        let (a1, a2) = ((axis + 1) % 3, (axis + 2) % 3);
+        for side in [0usize, 1] {
+            let at = |i: usize, j: usize| (side << axis) | (i << a1) | (j << a2);
+            let mut q = [at(0, 0), at(1, 0), at(1, 1), at(0, 1)];
+            let n = (corner(q[1]) - corner(q[0])).cross(&(corner(q[2]) - corner(q[0])));
+            let outward = if side == 1 { n[axis] > 0.0 } else { n[axis] < 0.0 };
+            if !outward {
+                q.swap(1, 3);
+            }
+            b.quad(v[q[0]], v[q[1]], v[q[2]], v[q[3]]);
+        }
+    }
+    b.pieces.push((0..8).map(corner).collect());
+    b
+}
+
+/// The polar outline (radius at angle 2πk/n) of a convex polygon that holds
+/// the origin, for [`extrude_polar`].
+fn convex_polar(polygon: &[(f64, f64)], n: usize) -> Vec<f64> {
+    (0..n)
+        .map(|k| {
+            let a = TAU * k as f64 / n as f64;
+            let d = (a.cos(), a.sin());
+            (0..polygon.len())
+                .filter_map(|e| {
+                    let (p, q) = (polygon[e], polygon[(e + 1) % polygon.len()]);
+                    // Outward normal of edge p→q (counter-clockwise polygon).
+                    let nrm = (q.1 - p.1, p.0 - q.0);
+                    let along = nrm.0 * d.0 + nrm.1 * d.1;
+                    (along > 1e-12).then(|| (nrm.0 * p.0 + nrm.1 * p.1) / along)
+                })
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect()
+}
+
+/// A tube of outer radius `r`, bore `bore`, along z from `z0` to `z1`.
+fn tube(r: f64, bore: f64, z0: f64, z1: f64) -> Builder {
+    extrude_polar(&circle(32, r), bore, z0, z1, 8)
+}
+
 fn build(family: Family, rng: &mut SplitMix64) -> Builder {
     let mm = 0.001;
     match family {
@@ -341,6 +417,98 @@ fn build(family: Family, rng: &mut SplitMix64) -> Builder {
             b.append(boss, &pose([x, 0.0, 0.0], [0.0, 0.0, 0.0]));
             b
         }
+        Family::TubeFitting => {
+            let r = uniform(rng, 6.0, 20.0) * mm;
+            let bore = r * uniform(rng, 0.55, 0.8);
+            let along_x = [0.0, std::f64::consts::FRAC_PI_2, 0.0];
+            let mut b = Builder::default();
+            if rng.next_f64() < 0.5 {
+                // Tee: a run along x and a branch up from its middle.
+                let run = r * uniform(rng, 4.0, 7.0);
+                b.append(tube(r, bore, -run / 2.0, run / 2.0), &pose([0.0, 0.0, 0.0], along_x));
+                b.append(tube(r, bore, 0.0, r * uniform(rng, 2.0, 3.5)), &Rigid3::identity());
+            } else {
+                // Elbow: two legs meeting in a knuckle whose axis is y.
+                let (l1, l2) = (r * uniform(rng, 2.0, 4.0), r * uniform(rng, 2.0, 4.0));
+                b.append(tube(r, bore, 0.0, l1), &pose([0.0, 0.0, 0.0], along_x));
+                b.append(tube(r, bore, 0.0, l2), &Rigid3::identity());
+                let knuckle = extrude_polar(&circle(32, r * 1.05), 0.0, -r * 1.05, r * 1.05, 1);
+                b.append(knuckle, &pose([0.0, 0.0, 0.0], [std::f64::consts::FRAC_PI_2, 0.0, 0.0]));
+            }
+            // A hexagonal nut on one end, half of the time.
+            if rng.next_f64() < 0.5 {
+                let l = r * 1.2;
+                b.append(extrude_polar(&circle(6, r * 1.35), bore, -l, 0.0, 6), &Rigid3::identity());
+            }
+            b
+        }
+        Family::Zigzag => {
+            let (w, t) = (uniform(rng, 8.0, 25.0) * mm, uniform(rng, 1.5, 4.0) * mm);
+            let bend = uniform(rng, 25.0, 60.0).to_radians();
+            let segments = 3 + rng.below(3);
+            let mut b = Builder::default();
+            let mut at = Vector3::zeros();
+            for s in 0..segments {
+                let len = uniform(rng, 15.0, 40.0) * mm;
+                let a = if s % 2 == 0 { bend } else { -bend };
+                let dir = Vector3::new(a.cos(), 0.0, a.sin());
+                // Lengthened by the bend's reach so that the joints close.
+                let half = len / 2.0 + t * bend.tan();
+                let c = at + dir * (len / 2.0);
+                b.append(cuboid([half, w / 2.0, t / 2.0]), &pose([c.x, c.y, c.z], [0.0, -a, 0.0]));
+                at += dir * len;
+            }
+            b
+        }
+        Family::EyeBolt => {
+            let rs = uniform(rng, 3.0, 8.0) * mm;
+            let shank = rs * uniform(rng, 4.0, 10.0);
+            let ring_out = rs * uniform(rng, 2.5, 3.5);
+            let ring_in = ring_out * uniform(rng, 0.55, 0.7);
+            let ring_t = rs * uniform(rng, 1.6, 2.4);
+            let mut b = extrude_polar(&circle(24, rs), 0.0, 0.0, shank, 1);
+            // The ring stands on the shank: its axis along y.
+            let ring = extrude_polar(&circle(48, ring_out), ring_in, -ring_t / 2.0, ring_t / 2.0, 10);
+            let zc = shank + ring_out - (ring_out - ring_in) * 0.3;
+            b.append(ring, &pose([0.0, 0.0, zc], [std::f64::consts::FRAC_PI_2, 0.0, 0.0]));
+            // A collar where the ring meets the shank.
+            b.append(extrude_polar(&circle(24, rs * 1.7), 0.0, shank - rs, shank + rs * 0.3, 1), &Rigid3::identity());
+            b
+        }
+        Family::Connector => {
+            let a = uniform(rng, 15.0, 45.0) * mm;
+            let bw = a * uniform(rng, 0.75, 0.9);
+            let c = uniform(rng, 6.0, 12.0) * mm;
+            let shell_h = uniform(rng, 5.0, 10.0) * mm;
+            let flange_t = uniform(rng, 1.5, 3.0) * mm;
+            let (fw, fh) = (a / 0.55, c + uniform(rng, 4.0, 8.0) * mm);
+            let mut b = perforated_plate(fw, fh, flange_t, 5, 1, &[true, false, false, false, true], 0.5);
+            let trapezoid = [(-bw / 2.0, -c / 2.0), (bw / 2.0, -c / 2.0), (a / 2.0, c / 2.0), (-a / 2.0, c / 2.0)];
+            b.append(
+                extrude_polar(&convex_polar(&trapezoid, 96), 0.0, flange_t, flange_t + shell_h, 1),
+                &Rigid3::identity(),
+            );
+            // The body behind the flange.
+            let depth = uniform(rng, 6.0, 15.0) * mm;
+            b.append(cuboid([a * 0.4, c * 0.45, depth / 2.0]), &pose([0.0, 0.0, -depth / 2.0], [0.0, 0.0, 0.0]));
+            b
+        }
+        Family::DShaft => {
+            let r = uniform(rng, 4.0, 15.0) * mm;
+            let len = r * uniform(rng, 5.0, 12.0);
+            let flat = r * uniform(rng, 0.6, 0.85);
+            let flat_len = len * uniform(rng, 0.3, 0.6);
+            let n = 96;
+            let d_outline: Vec<f64> = (0..n)
+                .map(|k| {
+                    let c = (TAU * k as f64 / n as f64).cos();
+                    if c > flat / r { flat / c } else { r }
+                })
+                .collect();
+            let mut b = extrude_polar(&circle(n, r), 0.0, 0.0, len - flat_len, 1);
+            b.append(extrude_polar(&d_outline, 0.0, len - flat_len, len, 1), &Rigid3::identity());
+            b
+        }
     }
 }
 
@@ -404,6 +572,57 @@ mod tests {
                 .sum();
             assert!(vol > 0.0, "{:?} seed {seed}: volume {vol}", p.family);
         }
+    }
+
+    #[test]
+    fn held_out_families_make_valid_closed_parts_and_training_never_draws_them() {
+        for family in Family::HELD_OUT {
+            assert!(!Family::ALL.contains(&family), "{family:?} is held out of training");
+            for seed in 0..40 {
+                let p = generate_family(family, seed);
+                assert!(p.mesh.check_size(SizeLimits::default()).is_ok(), "{family:?} {seed}");
+                let d = p.mesh.diameter();
+                assert!((0.01..0.3).contains(&d), "{family:?} {seed}: {d}");
+                let all: Vec<Point3<f64>> = p.convex_pieces.iter().flatten().copied().collect();
+                let pb = zerobp_core::geometry::mesh::Aabb::of(&all).expect("pieces");
+                let mb = p.mesh.aabb();
+                assert!((pb.min - mb.min).max() < 1e-9 && (mb.max - pb.max).max() < 1e-9, "{family:?} {seed}");
+                // Every piece (and so the union) has outward-wound volume.
+                let v = p.mesh.vertices();
+                let vol: f64 = p
+                    .mesh
+                    .triangles()
+                    .iter()
+                    .map(|t| {
+                        v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0
+                    })
+                    .sum();
+                assert!(vol > 0.0, "{family:?} seed {seed}: volume {vol}");
+            }
+        }
+        for seed in 0..1000 {
+            assert!(!Family::HELD_OUT.contains(&generate(seed).family));
+        }
+    }
+
+    #[test]
+    fn a_cuboid_is_closed_and_outward() {
+        let b = cuboid([0.01, 0.02, 0.03]).finish(Family::Zigzag, 0);
+        let v = b.mesh.vertices();
+        let vol: f64 = b
+            .mesh
+            .triangles()
+            .iter()
+            .map(|t| v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0)
+            .sum();
+        assert!((vol - 0.02 * 0.04 * 0.06).abs() < 1e-12, "{vol}");
+    }
+
+    #[test]
+    fn a_convex_polygon_outline_follows_its_edges() {
+        let square = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)];
+        let r = convex_polar(&square, 8);
+        assert!((r[0] - 1.0).abs() < 1e-12 && (r[1] - 2f64.sqrt()).abs() < 1e-12 && (r[2] - 1.0).abs() < 1e-12);
     }
 
     #[test]

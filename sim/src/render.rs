@@ -256,14 +256,15 @@ pub fn render(
 
 /// A camera above the bin centre looking straight down, high enough that
 /// the whole bin (outer rim) is in view, with its x axis along the bin's.
-pub fn camera_above(bin: &BinSpec, intrinsics: Intrinsics) -> Rigid3 {
+pub fn camera_above(bin: &BinSpec, intrinsics: Intrinsics, margin: f64) -> Rigid3 {
     let [ix, iy, iz] = bin.inner_m;
     let (ox, oy) = (ix / 2.0 + bin.wall_m, iy / 2.0 + bin.wall_m);
     let k = intrinsics;
-    // Distance from the camera to the rim so that the rim fits, 5 % margin.
+    // Distance from the camera to the rim so that the rim fits, with the
+    // margin (1.05: 5 % to spare).
     let half_w = (k.cx.min(k.width as f64 - k.cx)) / k.fx;
     let half_h = (k.cy.min(k.height as f64 - k.cy)) / k.fy;
-    let dist = 1.05 * (ox / half_w).max(oy / half_h);
+    let dist = margin * (ox / half_w).max(oy / half_h);
     // camera_from_bin: the camera sits at z = iz + dist, optical axis −z_bin,
     // image y along −y_bin (a half turn about x).
     let bin_from_camera = Rigid3::from_parts(
@@ -286,7 +287,7 @@ mod tests {
         let bin = BinSpec { inner_m: [0.3, 0.2, 0.1], wall_m: 0.01, floor_m: 0.02 };
         let cube = TriMesh::cuboid(Point3::new(-0.02, -0.02, -0.02), Point3::new(0.02, 0.02, 0.02));
         let mesh = RenderMesh::new(&cube).expect("bvh");
-        let cam = Camera { intrinsics: k(), camera_from_bin: camera_above(&bin, k()) };
+        let cam = Camera { intrinsics: k(), camera_from_bin: camera_above(&bin, k(), 1.05) };
         let on_floor = Rigid3::translation(0.0, 0.0, 0.02);
         let one = render(&mesh, &[on_floor], &bin, &cam, 1);
         let camera_z = cam.camera_from_bin.inverse().translation.vector.z;
@@ -315,7 +316,7 @@ mod tests {
         let bin = BinSpec { inner_m: [0.3, 0.2, 0.1], wall_m: 0.01, floor_m: 0.02 };
         let cube = TriMesh::cuboid(Point3::new(-0.02, -0.02, -0.02), Point3::new(0.02, 0.02, 0.02));
         let mesh = RenderMesh::new(&cube).expect("bvh");
-        let cam = Camera { intrinsics: k(), camera_from_bin: camera_above(&bin, k()) };
+        let cam = Camera { intrinsics: k(), camera_from_bin: camera_above(&bin, k(), 1.05) };
         let low = Rigid3::translation(0.0, 0.0, 0.02);
         let high = Rigid3::translation(0.01, 0.0, 0.06);
         let f = render(&mesh, &[low, high], &bin, &cam, 2);

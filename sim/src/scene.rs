@@ -67,6 +67,10 @@ pub struct SceneConfig {
     pub camera_jitter_deg: f64,
     /// Random shift of the camera, metres (uniform in ±, each axis).
     pub camera_jitter_m: f64,
+    /// How far the camera stands back: 1 frames the bin's outer rim
+    /// exactly, more shows the table around it (the camera higher up).
+    #[serde(default = "default_camera_margin")]
+    pub camera_margin: f64,
     pub intensity: bool,
     pub threads: usize,
     pub pile: PileParams,
@@ -84,11 +88,16 @@ impl Default for SceneConfig {
             noise: SensorNoise::default(),
             camera_jitter_deg: 2.0,
             camera_jitter_m: 0.005,
+            camera_margin: default_camera_margin(),
             intensity: true,
             threads: 2,
             pile: PileParams::default(),
         }
     }
+}
+
+fn default_camera_margin() -> f64 {
+    1.05
 }
 
 /// Ground truth of one instance.
@@ -149,7 +158,7 @@ fn draw_scene(part: &SimPart, cfg: &SceneConfig, seed: u64) -> Result<(usize, Bi
     let mut rng = SplitMix64::new(seed ^ 0x5ce7e);
     let count = cfg.count_min + rng.below(cfg.count_max - cfg.count_min + 1);
     let bin = cfg.bin.unwrap_or_else(|| BinSpec::for_parts(part.diameter_m, cfg.count_max));
-    let nominal = camera_above(&bin, cfg.intrinsics);
+    let nominal = camera_above(&bin, cfg.intrinsics, cfg.camera_margin);
     let mut jitter = || 2.0 * rng.next_f64() - 1.0;
     let tilt = UnitQuaternion::from_euler_angles(
         jitter() * cfg.camera_jitter_deg.to_radians(),

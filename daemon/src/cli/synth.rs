@@ -16,7 +16,7 @@ use zerobp_core::geometry::mesh::TriMesh;
 use zerobp_core::geometry::transform::to_bop;
 use zerobp_sim::noise::SensorNoise;
 use zerobp_sim::physics::BinSpec;
-use zerobp_sim::procedural::generate;
+use zerobp_sim::procedural::{Family, generate, generate_family};
 use zerobp_sim::scene::{SceneConfig, SimPart, synth_scene};
 
 /// Predefined datasets defined in the repository.
@@ -25,6 +25,83 @@ pub enum Suite {
     /// The development benchmark: every shared part (../shared/data/parts),
     /// 4 images each at 1280×1024, 8–16 parts per bin, seed 2026.
     Dev,
+    /// The validation benchmark, which decides nothing: 15 procedural parts
+    /// of the five families held out of training (3 of each), 4 images
+    /// each, seed 7331, every part under one of five conditions that the
+    /// dev suite does not have (a nearly empty bin, a nearly full one, the
+    /// camera higher up with the table in view and tilted 5°, a noisier
+    /// sensor over a shallow thick-walled bin, a deep thin-walled bin).
+    Val,
+}
+
+/// The validation suite's conditions, one per part.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+enum Condition {
+    /// 2–5 parts in a bin sized for 12.
+    NearlyEmpty,
+    /// 14–20 parts in a bin sized for 10: piled deep, up to the rim.
+    NearlyFull,
+    /// Camera 1.5× the distance that frames the rim (table in view),
+    /// tilted up to ±5°, 6–14 parts.
+    HighTilted,
+    /// Sensor noise doubled, 3× the speckle and specular dropout, over a
+    /// bin 0.9 part diameters deep with 30 mm walls, 6–12 parts.
+    NoisyShallow,
+    /// A bin 2.2 part diameters deep with 4 mm walls (sized for 10),
+    /// tilted up to ±4°, 10–18 parts.
+    DeepThin,
+}
+
+impl Condition {
+    const ALL: [Condition; 5] = [
+        Condition::NearlyEmpty,
+        Condition::NearlyFull,
+        Condition::HighTilted,
+        Condition::NoisyShallow,
+        Condition::DeepThin,
+    ];
+
+    /// `base` changed to this condition for a part of diameter `d` (m).
+    fn apply(self, base: &SceneConfig, d: f64) -> SceneConfig {
+        let mut c = *base;
+        let sized = |count: usize| BinSpec::for_parts(d, count);
+        match self {
+            Condition::NearlyEmpty => {
+                (c.count_min, c.count_max) = (2, 5);
+                c.bin = Some(sized(12));
+            }
+            Condition::NearlyFull => {
+                (c.count_min, c.count_max) = (14, 20);
+                c.bin = Some(sized(10));
+            }
+            Condition::HighTilted => {
+                (c.count_min, c.count_max) = (6, 14);
+                c.camera_margin = 1.5;
+                c.camera_jitter_deg = 5.0;
+            }
+            Condition::NoisyShallow => {
+                (c.count_min, c.count_max) = (6, 12);
+                let mut bin = sized(12);
+                bin.inner_m[2] = (0.9 * d).max(0.03);
+                bin.wall_m = 0.03;
+                c.bin = Some(bin);
+                let n = &mut c.noise;
+                n.sigma0_mm *= 2.0;
+                n.sigma_k_mm_per_m2 *= 2.0;
+                n.speckle_dropout = (n.speckle_dropout * 3.0).min(0.5);
+                n.specular_dropout = (n.specular_dropout * 3.0).min(0.9);
+            }
+            Condition::DeepThin => {
+                (c.count_min, c.count_max) = (10, 18);
+                let mut bin = sized(10);
+                bin.inner_m[2] = (2.2 * d).clamp(0.06, 0.5);
+                bin.wall_m = 0.004;
+                c.bin = Some(bin);
+                c.camera_jitter_deg = 4.0;
+            }
+        }
+        c
+    }
 }
 
 #[derive(Debug, Args)]
@@ -111,6 +188,9 @@ fn parse_count(s: &str) -> Result<(usize, usize)> {
 
 struct Part {
     name: String,
+    /// The scene settings of this part's images.
+    cfg: SceneConfig,
+    condition: Option<Condition>,
     mesh: TriMesh,
     sim: SimPart,
     info: ModelInfo,
@@ -124,19 +204,39 @@ struct SynthRecord<'a> {
     count: (usize, usize),
     seed: u64,
     config: &'a SceneConfig,
+    /// Per part where a suite varies the scene (obj_id, condition, settings).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    conditions: Vec<(u32, Condition, &'a SceneConfig)>,
 }
 
 pub fn run(a: &SynthArgs) -> Result<()> {
     let (mut parts_in, mut images, mut count, mut seed) = (a.parts.clone(), a.images, parse_count(&a.count)?, a.seed);
-    if let Some(Suite::Dev) = a.suite {
-        parts_in = crate::paths::shared_parts(&crate::paths::default_parts_dir())
-            .context("the dev suite needs the shared parts")?;
-        images = 4;
-        count = (8, 16);
-        seed = 2026;
+    let mut held_out: Vec<(Family, u64, Condition)> = Vec::new();
+    match a.suite {
+        Some(Suite::Dev) => {
+            parts_in = crate::paths::shared_parts(&crate::paths::default_parts_dir())
+                .context("the dev suite needs the shared parts")?;
+            images = 4;
+            count = (8, 16);
+            seed = 2026;
+        }
+        Some(Suite::Val) => {
+            parts_in.clear();
+            images = 4;
+            count = (2, 20); // the conditions' range; each part has its own
+            seed = 7331;
+            // Three parts of each held-out family; each family meets three
+            // of the five conditions, each condition three families.
+            for (f, family) in Family::HELD_OUT.into_iter().enumerate() {
+                for k in 0..3 {
+                    held_out.push((family, 7331 + 10 * f as u64 + k as u64, Condition::ALL[(f + k) % 5]));
+                }
+            }
+        }
+        None => {}
     }
-    if parts_in.is_empty() && a.procedural == 0 {
-        bail!("nothing to synthesise: give --part MESH, --procedural N or --suite dev");
+    if parts_in.is_empty() && a.procedural == 0 && held_out.is_empty() {
+        bail!("nothing to synthesise: give --part MESH, --procedural N, --suite dev or --suite val");
     }
     if images == 0 {
         bail!("--images must be at least 1");
@@ -205,17 +305,22 @@ pub fn run(a: &SynthArgs) -> Result<()> {
             t.elapsed().as_secs_f64()
         );
         let name = zerobp_cad::store::default_name(path);
-        parts.push(Part { name, info: ModelInfo::from_prepared(&body), mesh, sim });
+        parts.push(Part { name, info: ModelInfo::from_prepared(&body), mesh, sim, cfg, condition: None });
     }
-    for s in a.procedural_start..a.procedural_start + a.procedural {
-        let p = generate(s);
+    let procedural = (a.procedural_start..a.procedural_start + a.procedural).map(|s| (generate(s), None));
+    let held_out = held_out.iter().map(|&(f, s, c)| (generate_family(f, s), Some(c)));
+    for (p, condition) in procedural.chain(held_out) {
+        let s = p.seed;
         let body = prepare_body(&p.mesh, &params).with_context(|| format!("preparing procedural part {s}"))?;
         let sim = SimPart::from_procedural(&p)?;
+        let part_cfg = condition.map_or(cfg, |c| c.apply(&cfg, sim.diameter_m));
         parts.push(Part {
             name: format!("procedural-{s}-{:?}", p.family).to_lowercase(),
             info: ModelInfo::from_prepared(&body),
             mesh: p.mesh,
             sim,
+            cfg: part_cfg,
+            condition,
         });
     }
 
@@ -236,6 +341,11 @@ pub fn run(a: &SynthArgs) -> Result<()> {
         count,
         seed,
         config: &cfg,
+        conditions: parts
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| p.condition.map(|c| (i as u32 + 1, c, &p.cfg)))
+            .collect(),
     };
     write_json(&a.out.join("zerobp_synth.json"), &record)?;
 
@@ -250,7 +360,7 @@ pub fn run(a: &SynthArgs) -> Result<()> {
             let t = Instant::now();
             let image_seed =
                 seed ^ (obj_id as u64).wrapping_mul(0x1000_0000_01b3) ^ (im_id as u64).wrapping_mul(0x9E37_79B9);
-            let out = synth_scene(&part.sim, &cfg, image_seed)
+            let out = synth_scene(&part.sim, &part.cfg, image_seed)
                 .with_context(|| format!("scene of part {obj_id}, image {im_id}"))?;
             bin.get_or_insert(out.bin);
             let (r, t_mm) = to_bop(&out.camera_from_bin);
@@ -291,8 +401,9 @@ pub fn run(a: &SynthArgs) -> Result<()> {
             done += 1;
             let eta = started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
             eprintln!(
-                "[{done}/{total}] {} image {im_id}: {n} parts ({top} top-layer), {} physics steps{}, {:.2} s, eta {eta:.0} s",
+                "[{done}/{total}] {}{} image {im_id}: {n} parts ({top} top-layer), {} physics steps{}, {:.2} s, eta {eta:.0} s",
                 part.name,
+                part.condition.map(|c| format!(" ({c:?})")).unwrap_or_default(),
                 out.physics_steps,
                 if out.settled { "" } else { " (not settled)" },
                 t.elapsed().as_secs_f64()
