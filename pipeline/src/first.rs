@@ -35,6 +35,7 @@ use zerobp_core::grasp::{
 use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{Candidate, explained, kept, par_map, register_pixels, remainders_of, split_pieces};
+use crate::recall::Recalled;
 
 /// A segment's pickability before registration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,6 +153,13 @@ struct Waiting {
 pub struct FirstResult {
     /// Verified candidates (duplicates suppressed), best first.
     pub candidates: Vec<Candidate>,
+    /// Per candidate: the pixels it was registered on (or, recalled, the
+    /// pixels it explained last cycle).
+    pub pixels: Vec<Vec<u32>>,
+    /// Recalled poses offered (re-verified on this frame).
+    pub reused: usize,
+    /// Unchanged segments that no recalled pose explains, left for last.
+    pub deferred: usize,
     /// The best pick, or the grasp hurdles of every candidate tried.
     pub choice: Result<PickChoice, GraspNoPick>,
     /// Candidates that reached the score threshold and were grasp-checked.
@@ -165,8 +173,57 @@ pub struct FirstResult {
     pub stopped_on_bound: bool,
 }
 
+/// The best pick so far and what the grasp checks saw.
+#[derive(Default)]
+struct Tried {
+    /// The best pick, with the pose it grasps.
+    best: Option<(PickChoice, Candidate)>,
+    rejections: RejectionCounts,
+    considered: usize,
+    /// Poses grasp-checked.
+    checked: usize,
+}
+
+impl Tried {
+    /// Grasp-checks `poses[k]` for `ks` (those scoring at least the pick
+    /// threshold) and keeps the better pick.
+    fn check(
+        &mut self,
+        poses: &[(Rigid3, f64)],
+        ks: impl Iterator<Item = usize>,
+        part: &PickablePart,
+        scene: &PickScene<'_>,
+        pick: &PickSettings,
+    ) {
+        let new: Vec<PoseCandidate> = ks
+            .filter(|&k| poses[k].1 >= pick.min_score)
+            .map(|k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
+            .collect();
+        if new.is_empty() {
+            return;
+        }
+        self.checked += new.len();
+        match choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params) {
+            Ok(c) => {
+                self.considered += c.considered;
+                self.rejections += c.rejections;
+                if self.best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
+                    let k = new[c.candidate];
+                    self.best = Some((c, Candidate { camera_from_model: k.camera_from_model, score: k.score }));
+                }
+            }
+            Err(np) => {
+                self.considered += np.considered;
+                self.rejections += np.rejections;
+            }
+        }
+    }
+}
+
 /// Registers `segs` in pickability order until the best feasible grasp can
-/// no longer be beaten (see the module documentation).
+/// no longer be beaten (see the module documentation). `recalled`: the
+/// last cycle's poses re-verified on `df` (offered first) and which
+/// segments kept their depth ([`crate::recall::recheck`]).
 #[allow(clippy::too_many_arguments)]
 pub fn pick_first(
     df: &DepthFrame,
@@ -176,6 +233,7 @@ pub fn pick_first(
     part: &PickablePart,
     params: &PipelineParams,
     pick: &PickSettings,
+    recalled: Option<&Recalled>,
     should_stop: &(dyn Fn() -> bool + Sync),
 ) -> FirstResult {
     let model = &part.part;
@@ -184,21 +242,31 @@ pub fn pick_first(
     let budget = params.budget.max_instances + params.budget.max_second_pass;
     let threads = if model.registrar.concurrent() { params.budget.threads } else { 1 };
     let mut labels = Labels::of(df, segs);
-    let mut queue: Vec<Waiting> = segs
-        .iter()
-        .enumerate()
-        .map(|(k, s)| Waiting {
-            seg: s.clone(),
-            prior: prior_of(df, s, k as u32, &labels.map, bin, model.diameter_m, pf),
-            derived: false,
-        })
-        .collect();
+    let unchanged = |k: usize| recalled.is_some_and(|r| r.unchanged.get(k).copied().unwrap_or(false));
+    let (mut queue, mut deferred): (Vec<Waiting>, Vec<Waiting>) = (Vec::new(), Vec::new());
+    for (k, s) in segs.iter().enumerate() {
+        let prior = prior_of(df, s, k as u32, &labels.map, bin, model.diameter_m, pf);
+        let wt = Waiting { seg: s.clone(), prior, derived: false };
+        if unchanged(k) { deferred.push(wt) } else { queue.push(wt) }
+    }
     let explain_tol = sp.explain_tol_frac * model.diameter_m;
+    // Every pose kept so far, with the pixels it was registered on.
     let mut poses: Vec<(Rigid3, f64)> = Vec::new();
-    // The best pick so far, with the pose it grasps.
-    let mut best: Option<(PickChoice, Candidate)> = None;
-    let mut rejections = RejectionCounts::default();
-    let (mut considered, mut checked, mut registrations, mut fragments) = (0usize, 0usize, 0usize, 0usize);
+    let mut sources: Vec<Vec<u32>> = Vec::new();
+    let mut tried = Tried::default();
+    // The recalled poses first: re-verified on this frame, they need no
+    // registration; their parts' segments are fragments below.
+    let reused = recalled.map_or(0, |r| r.poses.len());
+    if let Some(r) = recalled {
+        for (pose, score, pixels) in &r.poses {
+            poses.push((*pose, *score));
+            sources.push(pixels.clone());
+        }
+        let keep = kept(&poses, model, params);
+        tried.check(&poses, keep.into_iter(), part, scene, pick);
+    }
+    let deferred_at_start = deferred.len();
+    let (mut registrations, mut fragments) = (0usize, 0usize);
     let mut stopped_on_bound = false;
     while registrations < budget && !should_stop() {
         // A waiting segment mostly explained by a believable pose is that
@@ -216,10 +284,16 @@ pub fn pick_first(
         });
         fragments += before - queue.len();
         if queue.is_empty() {
+            // Unchanged segments no recalled pose explains gave no pose on
+            // this same depth last cycle: tried only when nothing picks.
+            if tried.best.is_none() && !deferred.is_empty() {
+                queue.append(&mut deferred);
+                continue;
+            }
             break;
         }
         queue.sort_by(|a, b| b.prior.prior.total_cmp(&a.prior.prior));
-        if let Some((b, _)) = &best {
+        if let Some((b, _)) = &tried.best {
             let bound = queue
                 .iter()
                 .map(|wt| rank_bound(&pick.params, bin, wt.prior.top_m + pf.height_allowance_m))
@@ -234,7 +308,7 @@ pub fn pick_first(
         let reg = |wt: &Waiting| register_pixels(df, &wt.seg.pixels, model, params);
         let results = par_map(&wave, threads, should_stop, &reg);
         registrations += results.iter().filter(|r| r.is_some()).count();
-        let mut fresh: Vec<(Rigid3, f64)> = Vec::new();
+        let mut fresh: Vec<(Rigid3, f64, Vec<u32>)> = Vec::new();
         for (wt, r) in wave.into_iter().zip(results) {
             match r {
                 Some((pose, score)) if score >= sp.failed_score || wt.derived => {
@@ -243,7 +317,7 @@ pub fn pick_first(
                             queue.push(derived(df, c, &mut labels, bin, model.diameter_m, pf));
                         }
                     }
-                    fresh.push((pose, score));
+                    fresh.push((pose, score, wt.seg.pixels));
                 }
                 _ if wt.derived => {}
                 _ => {
@@ -256,36 +330,19 @@ pub fn pick_first(
         }
         // Grasp-check the new poses that are not duplicates of better ones.
         let start = poses.len();
-        poses.extend(fresh);
+        for (pose, score, pixels) in fresh {
+            poses.push((pose, score));
+            sources.push(pixels);
+        }
         let keep = kept(&poses, model, params);
-        let new: Vec<PoseCandidate> = keep
-            .iter()
-            .filter(|&&k| k >= start && poses[k].1 >= pick.min_score)
-            .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
-            .collect();
-        if new.is_empty() {
-            continue;
-        }
-        checked += new.len();
-        match choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params) {
-            Ok(c) => {
-                considered += c.considered;
-                rejections += c.rejections;
-                if best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
-                    let k = new[c.candidate];
-                    best = Some((c, Candidate { camera_from_model: k.camera_from_model, score: k.score }));
-                }
-            }
-            Err(np) => {
-                considered += np.considered;
-                rejections += np.rejections;
-            }
-        }
+        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
     }
-    let keep = kept(&poses, model, params);
+    let mut keep = kept(&poses, model, params);
+    keep.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1));
     let mut candidates: Vec<Candidate> =
-        keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
-    candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+        keep.iter().map(|&k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
+    let mut pixels: Vec<Vec<u32>> = keep.iter().map(|&k| std::mem::take(&mut sources[k])).collect();
+    let Tried { best, rejections, considered, checked } = tried;
     let choice = match best {
         Some((mut c, chosen)) => {
             // A later, better-scored duplicate may have suppressed the
@@ -296,6 +353,8 @@ pub fn pick_first(
                 None => {
                     let at = candidates.iter().position(|k| k.score < chosen.score).unwrap_or(candidates.len());
                     candidates.insert(at, chosen);
+                    let from = poses.iter().position(|p| p.0 == chosen.camera_from_model && p.1 == chosen.score);
+                    pixels.insert(at, from.map(|k| sources[k].clone()).unwrap_or_default());
                     at
                 }
             };
@@ -310,8 +369,28 @@ pub fn pick_first(
             rejections,
         }),
     };
-    tracing::debug!(registrations, checked, fragments, left = queue.len(), stopped_on_bound, "pick-first cycle");
-    FirstResult { candidates, choice, checked, registrations, left_waiting: queue.len(), fragments, stopped_on_bound }
+    tracing::debug!(
+        registrations,
+        checked,
+        fragments,
+        reused,
+        deferred = deferred_at_start,
+        left = queue.len() + deferred.len(),
+        stopped_on_bound,
+        "pick-first cycle"
+    );
+    FirstResult {
+        candidates,
+        pixels,
+        reused,
+        deferred: deferred_at_start,
+        choice,
+        checked,
+        registrations,
+        left_waiting: queue.len() + deferred.len(),
+        fragments,
+        stopped_on_bound,
+    }
 }
 
 /// The share of `true` in `flags` (0 for none).
@@ -342,13 +421,14 @@ fn derived(
 mod tests {
     use std::collections::BTreeMap;
 
-    use nalgebra::{Translation3, Vector3};
+    use nalgebra::Vector3;
     use zerobp_core::geometry::mesh::TriMesh;
     use zerobp_core::grasp::{ApproachLimits, AutoGraspParams, PickModel};
 
     use super::*;
     use crate::passes::register_segments;
     use crate::pick::auto_suction;
+    use crate::recall::{Recall, recheck};
     use crate::testkit::{Oracle, model_of, render};
 
     /// Five 60 × 40 × 8 mm plates lying flat in a bin 0.5 m under the
@@ -362,26 +442,44 @@ mod tests {
         scene_points: Vec<Point3<f64>>,
     }
 
-    fn pile(lift_m: f64) -> Pile {
-        let mesh = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.004), Point3::new(0.03, 0.02, 0.004));
-        let bin = BinBox {
+    fn plate() -> TriMesh {
+        TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.004), Point3::new(0.03, 0.02, 0.004))
+    }
+
+    fn bin_box() -> BinBox {
+        BinBox {
             camera_from_bin: Rigid3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(std::f64::consts::PI, 0.0, 0.0)),
             inner_m: [0.26, 0.19, 0.15],
-        };
-        let at = |x: f64, y: f64, z: f64| {
-            bin.camera_from_bin * Rigid3::from_parts(Translation3::new(x, y, 0.004 + z), Default::default())
-        };
-        let truths = vec![
-            at(0.0, 0.0, lift_m),
-            at(-0.065, -0.045, 0.0),
-            at(0.065, -0.045, 0.0),
-            at(-0.065, 0.045, 0.0),
-            at(0.065, 0.045, 0.0),
-        ];
-        let parts: Vec<(&TriMesh, Rigid3)> = truths.iter().map(|t| (&mesh, *t)).collect();
+        }
+    }
+
+    /// A plate at (x, y) over the floor, `z` higher, turned `yaw` about
+    /// the vertical.
+    fn at(x: f64, y: f64, z: f64, yaw: f64) -> Rigid3 {
+        bin_box().camera_from_bin * Rigid3::new(Vector3::new(x, y, 0.004 + z), Vector3::new(0.0, 0.0, yaw))
+    }
+
+    fn pile(lift_m: f64) -> Pile {
+        pile_at(vec![
+            at(0.0, 0.0, lift_m, 0.0),
+            at(-0.065, -0.045, 0.0, 0.0),
+            at(0.065, -0.045, 0.0, 0.0),
+            at(-0.065, 0.045, 0.0, 0.0),
+            at(0.065, 0.045, 0.0, 0.0),
+        ])
+    }
+
+    /// Plates at `truths` (camera_from_model) on the bin's floor, rendered
+    /// and segmented by their true pixels, with a backend that knows them.
+    fn pile_at(truths: Vec<Rigid3>) -> Pile {
+        let mesh = plate();
+        let bin = bin_box();
+        let floor = TriMesh::cuboid(Point3::new(-0.13, -0.095, -0.01), Point3::new(0.13, 0.095, 0.0));
+        let mut parts: Vec<(&TriMesh, Rigid3)> = truths.iter().map(|t| (&mesh, *t)).collect();
+        parts.push((&floor, bin.camera_from_bin));
         let (df, owner) = render(&parts);
         let of = |n: u8| -> Vec<u32> { (0..owner.len()).filter(|&i| owner[i] == n).map(|i| i as u32).collect() };
-        let segs: Vec<Segment> = (1..=5).map(|n| Segment::from_pixels(&df, of(n))).collect();
+        let segs: Vec<Segment> = (1..=truths.len() as u8).map(|n| Segment::from_pixels(&df, of(n))).collect();
         let full_view = segs.iter().map(|s| s.pixels.len()).collect();
         let mut model = model_of(&mesh);
         let centroid_in_model = Point3::origin();
@@ -404,10 +502,104 @@ mod tests {
     }
 
     fn run(p: &Pile, params: &PipelineParams) -> FirstResult {
+        run_recalling(p, params, None)
+    }
+
+    fn run_recalling(p: &Pile, params: &PipelineParams, recalled: Option<&Recalled>) -> FirstResult {
         let base = p.bin.camera_from_bin.inverse();
         let scene =
             PickScene { points_in_camera: &p.scene_points, bin: &p.bin, base_from_camera: &base, depth: Some(&p.df) };
-        pick_first(&p.df, &p.segs, &p.bin, &scene, &p.part, params, &PickSettings::default(), &|| false)
+        pick_first(&p.df, &p.segs, &p.bin, &scene, &p.part, params, &PickSettings::default(), recalled, &|| false)
+    }
+
+    /// One cycle of the daemon's: re-verify what `last` left, pick first,
+    /// remember.
+    fn cycle(p: &Pile, last: Option<&Recall>) -> (FirstResult, Recall) {
+        let params = PipelineParams::default();
+        let pixels: Vec<&[u32]> = p.segs.iter().map(|s| s.pixels.as_slice()).collect();
+        let recalled = last.map(|l| recheck(&p.df, l, &pixels, &p.part.part, &params));
+        let r = run_recalling(p, &params, recalled.as_ref());
+        let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
+        let poses: Vec<(Rigid3, f64, &[u32])> =
+            r.candidates.iter().zip(&r.pixels).map(|(c, px)| (c.camera_from_model, c.score, px.as_slice())).collect();
+        let recall = Recall::remember(&p.df, &poses, sent, &p.part.part, &params);
+        (r, recall)
+    }
+
+    fn picked_pose(r: &FirstResult) -> Rigid3 {
+        r.candidates[r.choice.as_ref().expect("a pick").candidate].camera_from_model
+    }
+
+    /// What a cycle did, in one line (the candidates' pixels are long).
+    fn brief(r: &FirstResult) -> String {
+        format!(
+            "reused {}, deferred {}, registrations {}, candidates {:?}, pick {:?}",
+            r.reused,
+            r.deferred,
+            r.registrations,
+            r.candidates.iter().map(|c| (c.camera_from_model.translation.vector, c.score)).collect::<Vec<_>>(),
+            r.choice.as_ref().map(|c| c.candidate)
+        )
+    }
+
+    #[test]
+    fn a_part_that_did_not_move_is_reused_and_one_that_moved_is_registered_again() {
+        let p1 = pile(0.0);
+        let (r1, m1) = cycle(&p1, None);
+        assert_eq!((r1.registrations, r1.reused), (5, 0), "{}", brief(&r1));
+        let sent = picked_pose(&r1);
+        let k = p1.truths.iter().position(|t| same(t, &sent)).expect("the pick is on a true pose");
+
+        // The pick took that part; nothing else moved: the other four are
+        // offered again, re-verified, and nothing is registered.
+        let mut rest = p1.truths.clone();
+        rest.remove(k);
+        let p2 = pile_at(rest.clone());
+        let (r2, m2) = cycle(&p2, Some(&m1));
+        assert_eq!((r2.reused, r2.registrations), (4, 0), "{}", brief(&r2));
+        let second = picked_pose(&r2);
+        assert!(rest.iter().any(|t| same(t, &second)), "{}", brief(&r2));
+        // Re-verified on the new depth, which agrees with the old one there.
+        for c in &r2.candidates {
+            let was = r1.candidates.iter().find(|k| same(&k.camera_from_model, &c.camera_from_model)).expect("kept");
+            assert!((c.score - was.score).abs() < 1e-9 && c.score > 0.5, "{}", brief(&r2));
+        }
+
+        // The second pick missed (its part is still there) and a corner part
+        // turned 15° in place: the missed pose and the moved part's old pose
+        // are not offered again; the moved part is registered afresh.
+        // A corner part (the middle one has no room to turn).
+        let j = rest
+            .iter()
+            .position(|t| !same(t, &second) && t.translation.vector.xy().norm() > 0.05)
+            .expect("another corner part");
+        let old = rest[j];
+        let b = (bin_box().camera_from_bin.inverse() * old).translation.vector;
+        let mut moved = rest.clone();
+        moved[j] = at(b.x, b.y, 0.0, 15f64.to_radians());
+        let p3 = pile_at(moved.clone());
+        let (r3, _) = cycle(&p3, Some(&m2));
+        assert_eq!(r3.reused, 2, "four remembered, the missed one and the moved one dropped: {}", brief(&r3));
+        assert!(r3.registrations >= 1, "{}", brief(&r3));
+        assert!(
+            !r3.candidates.iter().any(|c| same(&c.camera_from_model, &old)),
+            "the moved part's old pose is offered: {}",
+            brief(&r3)
+        );
+        assert!(r3.candidates.iter().any(|c| same(&c.camera_from_model, &moved[j])), "{}", brief(&r3));
+        assert!(!same(&picked_pose(&r3), &old));
+    }
+
+    #[test]
+    fn nothing_is_reused_from_another_camera() {
+        let p1 = pile(0.0);
+        let (_, m1) = cycle(&p1, None);
+        // The same parts, the camera 5 mm farther: every depth changed.
+        let shifted: Vec<Rigid3> = p1.truths.iter().map(|t| Rigid3::translation(0.0, 0.0, 0.005) * t).collect();
+        let p2 = pile_at(shifted);
+        let (r2, _) = cycle(&p2, Some(&m1));
+        assert_eq!(r2.reused, 0, "{}", brief(&r2));
+        assert_eq!(r2.registrations, 5, "{}", brief(&r2));
     }
 
     fn same(a: &Rigid3, b: &Rigid3) -> bool {

@@ -22,6 +22,7 @@
 //! | [`passes`] | the two registration passes, near-symmetric twins, verification |
 //! | [`pick`] | one frame to one pick: candidates → grasp in the base frame, or NoPick |
 //! | [`first`] | the pick-first cycle: segments by pickability, stop at the rank bound |
+//! | [`recall`] | reuse across cycles: the last cycle's poses, re-verified on the new depth |
 //! | [`judge`] | the simulator's judge of a pick against the true parts (closed loop) |
 
 #![deny(clippy::disallowed_methods, clippy::disallowed_types)]
@@ -33,6 +34,7 @@ pub mod params;
 pub mod part;
 pub mod passes;
 pub mod pick;
+pub mod recall;
 #[cfg(test)]
 mod testkit;
 
@@ -41,3 +43,4 @@ pub use params::PipelineParams;
 pub use part::{Backend, PartError, PartModel, PickSettings, PickablePart, PreparedPart};
 pub use passes::{Candidate, Registered, register_segments};
 pub use pick::{CycleFrame, FramePick, NoPick, Stage, pick_in_frame};
+pub use recall::Recall;

@@ -31,6 +31,8 @@ pub struct PipelineParams {
     /// Verification and duplicate suppression.
     pub verify: Verify,
     pub pick_first: PickFirst,
+    /// Reuse across cycles ([`crate::recall`]).
+    pub reuse: Reuse,
 }
 
 /// How many registrations a frame gets.
@@ -219,6 +221,34 @@ impl Default for PickFirst {
             prior_size: 0.25,
             prior_walls: 0.25,
         }
+    }
+}
+
+/// When a remembered pose may be offered again.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Reuse {
+    /// Remember the last cycle and re-verify its poses (true), or register
+    /// every cycle from scratch (false).
+    pub enabled: bool,
+    /// A pixel changed when its depth moved by more than this (several σ
+    /// of the sensor's noise).
+    pub change_m: f64,
+    /// A pose is reused while at most this share of its pixels changed
+    /// (flying pixels at its edges, noise)…
+    pub max_changed_share: f64,
+    /// …and at least this share of them still has a depth. A lost depth is
+    /// no evidence of change (a stereo sensor drops up to half of a face
+    /// turned to it, anew at each capture), but a part that is gone leaves
+    /// the floor or another part measured behind it, whose depth differs.
+    pub min_valid_share: f64,
+    /// Pixels of a pose compared (every n-th of those it explained).
+    pub pixel_stride: usize,
+}
+
+impl Default for Reuse {
+    fn default() -> Self {
+        Self { enabled: true, change_m: 0.002, max_changed_share: 0.05, min_valid_share: 0.3, pixel_stride: 2 }
     }
 }
 

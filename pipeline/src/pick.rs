@@ -18,6 +18,7 @@ use crate::frame::segment_frame;
 use crate::params::PipelineParams;
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{Candidate, register_segments};
+use crate::recall::{Recall, recheck};
 
 /// The standard cup radii tried for automatic suction grasps, largest first.
 pub const AUTO_CUP_RADII_M: [f64; 5] = [0.010, 0.0075, 0.006, 0.005, 0.004];
@@ -123,6 +124,11 @@ pub struct FramePick {
     pub stopped_on_bound: bool,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
+    /// Poses of the last cycle re-verified on this frame and offered.
+    pub reused: usize,
+    /// What the next cycle may reuse ([`crate::recall`]; pick-first with
+    /// reuse enabled, when the frame got as far as registering).
+    pub recall: Option<Recall>,
 }
 
 /// Why a frame gives no pick.
@@ -142,6 +148,9 @@ pub struct CycleFrame<'a> {
     pub prior: &'a BinPrior,
     /// Where the robot base is (hand-eye calibration).
     pub base_from_camera: &'a Rigid3,
+    /// What the last cycle of this part left, from the same fixed camera
+    /// (`None`: start from scratch).
+    pub last: Option<&'a Recall>,
 }
 
 /// One frame of a cycle: the bin, the segments, both registration passes,
@@ -166,6 +175,8 @@ pub fn pick_in_frame(
         registrations: 0,
         stopped_on_bound: false,
         outcome: Err(NoPick { reason, hurdle: None, text }),
+        reused: 0,
+        recall: None,
     };
     let (det, segs) = match segment_frame(df, prior, Some(model.diameter_m), params) {
         Ok(r) => r,
@@ -181,9 +192,30 @@ pub fn pick_in_frame(
         det.roi.iter().enumerate().filter(|(_, r)| **r).filter_map(|(i, _)| df.point_at(i)).collect();
     let scene_points = voxel_subsample(&roi_points, 0.003).map(|v| v.points).unwrap_or(roi_points);
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
+    let (mut reused, mut recall) = (0, None);
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
-        let r = pick_first(df, &segs, &det.bin, &scene, part, params, pick, should_stop);
+        let recalled = match frame.last {
+            Some(last) if params.reuse.enabled => {
+                let pixels: Vec<&[u32]> = segs.iter().map(|s| s.pixels.as_slice()).collect();
+                Some(recheck(df, last, &pixels, model, params))
+            }
+            _ => None,
+        };
+        let r = pick_first(df, &segs, &det.bin, &scene, part, params, pick, recalled.as_ref(), should_stop);
         on_stage(Stage::Registered);
+        reused = r.reused;
+        if params.reuse.enabled {
+            let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
+            // Only poses that could be picked are worth re-verifying.
+            let poses: Vec<(Rigid3, f64, &[u32])> = r
+                .candidates
+                .iter()
+                .zip(&r.pixels)
+                .filter(|(c, _)| c.score >= pick.min_score)
+                .map(|(c, p)| (c.camera_from_model, c.score, p.as_slice()))
+                .collect();
+            recall = Some(Recall::remember(df, &poses, sent, model, params));
+        }
         let found = r.candidates.len();
         let chosen = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate]);
         let mut cands = r.candidates;
@@ -237,5 +269,7 @@ pub fn pick_in_frame(
         registrations,
         stopped_on_bound,
         outcome,
+        reused,
+        recall,
     }
 }

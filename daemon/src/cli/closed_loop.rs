@@ -102,6 +102,8 @@ pub struct Summary {
     /// Registrations per trigger (mean), and the triggers answered on the
     /// pick-first rank bound with segments still waiting.
     pub registrations_mean: f64,
+    /// Poses of the previous trigger re-verified and offered, per trigger.
+    pub reused_mean: f64,
     pub bound_stops: u32,
     pub bins: Vec<BinRun>,
 }
@@ -147,7 +149,7 @@ pub fn run_cell(
         ..Summary::default()
     };
     let (mut vision_ms, mut capture_ms) = (Vec::new(), Vec::new());
-    let mut registrations = Vec::new();
+    let (mut registrations, mut reused) = (Vec::new(), Vec::new());
     let (mut triggers_until_2, mut good_until_2) = (0u32, 0u32);
     let mut cleared = Vec::new();
     for b in 0..a.bins {
@@ -155,6 +157,8 @@ pub fn run_cell(
         let mut live = LiveBin::new(sim_part, &cfg, seed).with_context(|| format!("bin {} of {name}", b + 1))?;
         let mut run = Tally { parts_start: live.parts_left(), ..Tally::default() };
         let mut streak = 0;
+        // What the last trigger left for reuse (a fresh bin starts afresh).
+        let mut last = None;
         while run.triggers < a.max_triggers && streak < a.nopick_limit {
             let left = live.parts_left();
             if left == 0 {
@@ -168,12 +172,19 @@ pub fn run_cell(
             let bin = capture.bin.context("the sim knows its bin")?;
             let prior = if a.detect_bin { BinPrior::Detect } else { BinPrior::Calibrated(bin) };
             let base_from_camera = bin.camera_from_bin.inverse();
-            let frame = CycleFrame { depth: &capture.depth, prior: &prior, base_from_camera: &base_from_camera };
+            let frame = CycleFrame {
+                depth: &capture.depth,
+                prior: &prior,
+                base_from_camera: &base_from_camera,
+                last: last.as_ref(),
+            };
             let t = Instant::now();
-            let result = pick_in_frame(&frame, part, params, settings, &|| false, &mut |_| {});
+            let mut result = pick_in_frame(&frame, part, params, settings, &|| false, &mut |_| {});
             let ms = t.elapsed().as_secs_f64() * 1e3;
+            last = result.recall.take();
             vision_ms.push(ms);
             registrations.push(result.registrations as f64);
+            reused.push(result.reused as f64);
             summary.bound_stops += u32::from(result.stopped_on_bound);
             let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let (good, status) = match &result.outcome {
@@ -230,12 +241,13 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations, {} reused, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
                 left,
                 result.registrations,
+                result.reused,
                 result.segments,
                 if result.stopped_on_bound { " (pick-first bound)" } else { "" },
                 capture_ms.last().copied().unwrap_or(0.0)
@@ -253,6 +265,7 @@ pub fn run_cell(
     summary.vision_ms_p99 = percentile(&vision_ms, 0.99);
     summary.capture_ms_p50 = percentile(&capture_ms, 0.5);
     summary.registrations_mean = registrations.iter().sum::<f64>() / registrations.len().max(1) as f64;
+    summary.reused_mean = reused.iter().sum::<f64>() / reused.len().max(1) as f64;
     Ok(summary)
 }
 

@@ -70,6 +70,11 @@ pub struct DemoArgs {
     /// measured depth (`[pick] surface_check = false`).
     #[arg(long, requires = "closed_loop")]
     no_surface_check: bool,
+    /// Closed loop: register every trigger from scratch instead of
+    /// re-verifying the poses of the trigger before (`[reuse] enabled =
+    /// false` in the pipeline's parameters).
+    #[arg(long, requires = "closed_loop")]
+    no_reuse: bool,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -108,6 +113,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
                 enabled: !a.full_frame,
                 ..zerobp_pipeline::params::PickFirst::default()
             },
+            reuse: zerobp_pipeline::params::Reuse { enabled: !a.no_reuse, ..zerobp_pipeline::params::Reuse::default() },
             ..zerobp_pipeline::PipelineParams::default()
         };
         let mut settings = zerobp_pipeline::PickSettings::default();

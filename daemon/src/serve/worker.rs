@@ -16,7 +16,7 @@ use zerobp_cad::store::ModelStore;
 use zerobp_core::frame::bin::BinPrior;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{ApproachLimits, PickModel};
-use zerobp_pipeline::{CycleFrame, PickSettings, PickablePart, PipelineParams, Stage, pick_in_frame};
+use zerobp_pipeline::{CycleFrame, PickSettings, PickablePart, PipelineParams, Recall, Stage, pick_in_frame};
 use zerobp_protocol::{FaultCode, NoPickReason, PoseMm};
 
 use crate::parts::{OwnCup, find_grasp_file, part_from_body, resolve_grasps};
@@ -102,6 +102,10 @@ pub struct PacEstimator {
     pub graphs: Option<Arc<zerobp_learned::PacGraphs>>,
     models: HashMap<String, Arc<PickablePart>>,
     cycles: u64,
+    /// What the last cycle left for reuse: its part id, model name and
+    /// poses ([`zerobp_pipeline::recall`]); re-verified on the next
+    /// capture of the same part and model, never sent as they are.
+    recall: Option<(u16, String, Recall)>,
 }
 
 impl PacEstimator {
@@ -123,6 +127,7 @@ impl PacEstimator {
             graphs: None,
             models: HashMap::new(),
             cycles: 0,
+            recall: None,
         }
     }
 
@@ -344,11 +349,22 @@ impl Estimator for PacEstimator {
         let t0 = std::time::Instant::now();
         let mut stages: Vec<(Stage, u64)> = Vec::with_capacity(3);
         let mut on_stage = |s: Stage| stages.push((s, t0.elapsed().as_millis() as u64));
-        let cycle_frame = CycleFrame { depth: df, prior: &prior, base_from_camera: &base_from_camera };
-        let frame = pick_in_frame(&cycle_frame, &loaded, &self.params, &self.pick.settings, should_stop, &mut on_stage);
+        // The last cycle's poses, when it was of this part and model.
+        let name = self.parts.get(&part_id).cloned().unwrap_or_default();
+        let last = self.recall.take().filter(|(id, n, _)| *id == part_id && *n == name).map(|r| r.2);
+        let cycle_frame =
+            CycleFrame { depth: df, prior: &prior, base_from_camera: &base_from_camera, last: last.as_ref() };
+        let mut frame =
+            pick_in_frame(&cycle_frame, &loaded, &self.params, &self.pick.settings, should_stop, &mut on_stage);
+        // A cancelled cycle's poses are incomplete: the next one starts afresh.
+        if !should_stop() {
+            self.recall = frame.recall.take().map(|r| (part_id, name, r));
+        }
         tracing::debug!(
             segments = frame.segments,
             candidates = frame.candidates.len(),
+            registrations = frame.registrations,
+            reused = frame.reused,
             stages = ?stages,
             "stages (ms since capture)"
         );

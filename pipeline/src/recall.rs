@@ -1,0 +1,157 @@
+//! Reuse across cycles: what the last cycle verified, re-verified on this
+//! cycle's depth.
+//!
+//! A pick changes a small part of the bin: the part leaves, its neighbours
+//! may settle, the rest lies where it lay. A fixed camera sees that in the
+//! depth itself, so a cycle remembers ([`Recall`]) the depth it measured and
+//! every pose it kept, each with the pixels it explained. The next cycle
+//! compares its own depth with the remembered one over those pixels
+//! ([`recheck`]): a pose whose pixels kept their depth (within
+//! [`Reuse::change_m`](crate::params::Reuse::change_m) at all but [`Reuse::max_changed_share`](crate::params::Reuse::max_changed_share) of them, and
+//! still measured at [`Reuse::min_valid_share`](crate::params::Reuse::min_valid_share)) is verified again against
+//! **this** cycle's depth — its score is recomputed from the new frame, not
+//! carried over — and offered before any registration. A pose whose pixels
+//! changed is not offered at all: its part moved, was covered or was
+//! uncovered, and its segment is registered afresh. The pose the last pick
+//! was made on is never offered again unregistered: if that part is still
+//! there the robot missed it, and only a fresh registration may send it.
+//!
+//! Segments whose pixels did not change and that no recalled pose explains
+//! gave no pose last time on the same depth: the pick-first cycle registers
+//! them only when nothing else gives a pick ([`Recalled::unchanged`]).
+//!
+//! The camera must not move between the two captures (eye-to-hand): a moved
+//! camera changes every pixel, and nothing is reused.
+
+use zerobp_core::frame::depth::DepthFrame;
+use zerobp_core::frame::verify::verify_pose;
+use zerobp_core::geometry::camera::Intrinsics;
+use zerobp_core::geometry::transform::Rigid3;
+
+use crate::params::PipelineParams;
+use crate::part::PartModel;
+use crate::passes::explained;
+
+/// One pose a cycle kept.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Remembered {
+    pub camera_from_model: Rigid3,
+    /// Its score in that cycle.
+    pub score: f64,
+    /// Score over the plain verification score (the registration's fit
+    /// factor), applied to the new verification.
+    pub fit: f64,
+    /// The pixels the pose explained in that cycle's depth.
+    pub pixels: Vec<u32>,
+}
+
+/// What a cycle leaves the next one: its depth and its kept poses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recall {
+    intrinsics: Intrinsics,
+    depth_m: Vec<f32>,
+    pub poses: Vec<Remembered>,
+    /// The pose the cycle's pick was made on.
+    pub sent: Option<Rigid3>,
+}
+
+impl Recall {
+    /// Remembers `df` and `poses` (camera_from_model, score, the pixels it
+    /// was registered on); each pose keeps the pixels it explains.
+    pub fn remember(
+        df: &DepthFrame,
+        poses: &[(Rigid3, f64, &[u32])],
+        sent: Option<Rigid3>,
+        model: &PartModel,
+        params: &PipelineParams,
+    ) -> Self {
+        let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+        let explain_tol = params.second_pass.explain_tol_frac * model.diameter_m;
+        let stride = params.reuse.pixel_stride.max(1);
+        let poses = poses
+            .iter()
+            .map(|&(pose, score, pixels)| {
+                let probe: Vec<u32> = pixels.iter().step_by(stride).copied().collect();
+                let on = explained(df, &probe, &model.tree, &pose, explain_tol);
+                let pixels = probe.iter().zip(&on).filter(|&(_, &x)| x).map(|(&p, _)| p).collect();
+                let plain = verify_pose(df, &model.points, &model.normals, &pose, tol).score;
+                let fit = if plain > 0.0 { (score / plain).min(1.0) } else { 0.0 };
+                Remembered { camera_from_model: pose, score, fit, pixels }
+            })
+            .collect();
+        Self { intrinsics: df.intrinsics, depth_m: df.depth_m().to_vec(), poses, sent }
+    }
+
+    /// Whether `df` can be compared with this recall pixel by pixel: the
+    /// same camera and image size.
+    fn comparable(&self, df: &DepthFrame) -> bool {
+        df.intrinsics == self.intrinsics && df.depth_m().len() == self.depth_m.len()
+    }
+}
+
+/// What [`recheck`] found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Recalled {
+    /// Remembered poses whose pixels did not change, re-verified on the new
+    /// depth: (camera_from_model, new score, their pixels).
+    pub poses: Vec<(Rigid3, f64, Vec<u32>)>,
+    /// Remembered poses not offered: their pixels changed, or the last pick
+    /// was made on them.
+    pub dropped: usize,
+    /// Per segment of the new frame: its pixels kept their depth.
+    pub unchanged: Vec<bool>,
+}
+
+/// Re-verifies `last`'s poses on `df` (see the module documentation) and
+/// marks which of `segments` (pixel lists of `df`) did not change.
+pub fn recheck(
+    df: &DepthFrame,
+    last: &Recall,
+    segments: &[&[u32]],
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Recalled {
+    let r = &params.reuse;
+    if !last.comparable(df) {
+        return Recalled { dropped: last.poses.len(), unchanged: vec![false; segments.len()], ..Recalled::default() };
+    }
+    let now = df.depth_m();
+    // Whether pixel i's depth changed (None: missing in either capture).
+    let changed = |i: usize| {
+        let (a, b) = (last.depth_m[i], now[i]);
+        (a > 0.0 && b > 0.0).then(|| ((a - b).abs() as f64) > r.change_m)
+    };
+    // (changed, compared, total) over pixels.
+    let tally = |pixels: &[u32], stride: usize| {
+        let (mut ch, mut both, mut n) = (0usize, 0usize, 0usize);
+        for &i in pixels.iter().step_by(stride.max(1)) {
+            n += 1;
+            if let Some(c) = changed(i as usize) {
+                both += 1;
+                ch += usize::from(c);
+            }
+        }
+        (ch, both, n)
+    };
+    let still = |(ch, both, n): (usize, usize, usize)| {
+        n > 0 && both as f64 >= r.min_valid_share * n as f64 && ch as f64 <= r.max_changed_share * both as f64
+    };
+    let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+    let mut out = Recalled::default();
+    for m in &last.poses {
+        let was_sent = last.sent.is_some_and(|s| {
+            s.rotation.angle_to(&m.camera_from_model.rotation) < 1e-9
+                && (s.translation.vector - m.camera_from_model.translation.vector).norm() < 1e-9
+        });
+        let t = tally(&m.pixels, 1);
+        tracing::debug!(was_sent, changed = t.0, compared = t.1, pixels = t.2, score = m.score, "recalled pose");
+        if was_sent || !still(t) {
+            out.dropped += 1;
+            continue;
+        }
+        let v = verify_pose(df, &model.points, &model.normals, &m.camera_from_model, tol);
+        out.poses.push((m.camera_from_model, v.score * m.fit, m.pixels.clone()));
+    }
+    out.unchanged = segments.iter().map(|s| still(tally(s, r.pixel_stride))).collect();
+    out
+}
