@@ -419,6 +419,12 @@ pub struct EvalReport {
     /// `images_with_estimates`.
     pub pick_precision: Option<f64>,
     pub picks_correct: usize,
+    /// Pick precision against coverage when only an image whose top
+    /// estimate scores at least a threshold gets a pick, for each of
+    /// [`PICK_CURVE_THRESHOLDS`]: how a score threshold trades picks for
+    /// precision.
+    #[serde(default)]
+    pub pick_curve: Vec<PickAtThreshold>,
     pub images: usize,
     pub images_with_estimates: usize,
     /// Mean over the images with a known time, seconds.
@@ -438,6 +444,22 @@ pub struct EvalReport {
     pub estimates_unknown_image: usize,
     /// Ground-truth instances without `visib_fract` (never top-layer).
     pub instances_without_visibility: usize,
+}
+
+/// The score thresholds of [`EvalReport::pick_curve`].
+pub const PICK_CURVE_THRESHOLDS: [f64; 8] = [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
+
+/// Picks at one score threshold: images whose top estimate scores at least
+/// `threshold`, how many of those are correct, and the shares.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PickAtThreshold {
+    pub threshold: f64,
+    pub images_picked: usize,
+    pub picks_correct: usize,
+    /// `picks_correct / images_picked`.
+    pub precision: Option<f64>,
+    /// `images_picked / images`.
+    pub coverage: Option<f64>,
 }
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -504,6 +526,7 @@ pub fn evaluate_with_progress(
         overall_recall_all: None,
         pick_precision: None,
         picks_correct: 0,
+        pick_curve: Vec::new(),
         images: images.len(),
         images_with_estimates: 0,
         mean_time_per_image_s: None,
@@ -517,6 +540,8 @@ pub fn evaluate_with_progress(
         instances_without_visibility: 0,
     };
     let mut time_sum = 0.0;
+    // Per image with estimates: its top estimate's score and correctness.
+    let mut tops: Vec<(f64, bool)> = Vec::new();
     for (done, im) in images.iter().enumerate() {
         let ests = by_image.remove(&(im.scene_id, im.im_id)).unwrap_or_default();
         let m = match_image(im, &ests, models, params)?;
@@ -537,9 +562,10 @@ pub fn evaluate_with_progress(
                 EstimateOutcome::OverLimit => report.estimates_over_limit += 1,
             }
         }
-        if let Some((_, correct)) = m.top_pick {
+        if let Some((ei, correct)) = m.top_pick {
             report.images_with_estimates += 1;
             report.picks_correct += usize::from(correct);
+            tops.push((ests[ei].score, correct));
         }
         if let Some(t) = m.time_s {
             report.images_timed += 1;
@@ -572,6 +598,20 @@ pub fn evaluate_with_progress(
     report.overall_recall_top = ratio(pooled.matched_top, pooled.targets_top);
     report.overall_recall_all = ratio(pooled.matched_all, pooled.instances);
     report.pick_precision = ratio(report.picks_correct, report.images_with_estimates);
+    report.pick_curve = PICK_CURVE_THRESHOLDS
+        .iter()
+        .map(|&threshold| {
+            let picked: Vec<bool> = tops.iter().filter(|t| t.0 >= threshold).map(|t| t.1).collect();
+            let correct = picked.iter().filter(|&&c| c).count();
+            PickAtThreshold {
+                threshold,
+                images_picked: picked.len(),
+                picks_correct: correct,
+                precision: ratio(correct, picked.len()),
+                coverage: ratio(picked.len(), report.images),
+            }
+        })
+        .collect();
     report.mean_time_per_image_s = (report.images_timed > 0).then(|| time_sum / report.images_timed as f64);
     Ok(report)
 }
@@ -857,6 +897,14 @@ mod tests {
         assert_eq!(report.images_with_estimates, 3);
         assert_eq!(report.picks_correct, 2);
         assert_eq!(report.pick_precision, Some(2.0 / 3.0));
+        // Tops: image 0 at 0.9 (correct), image 1 at 0.9 (wrong), image 3
+        // at 0.3 (correct).
+        let at_score = |t: f64| *report.pick_curve.iter().find(|p| (p.threshold - t).abs() < 1e-12).expect("threshold");
+        let low = at_score(0.3);
+        assert_eq!((low.images_picked, low.picks_correct, low.coverage), (3, 2, Some(0.75)));
+        let high = at_score(0.5);
+        assert_eq!((high.images_picked, high.picks_correct, high.precision), (2, 1, Some(0.5)));
+        assert_eq!(at_score(0.9).images_picked, 2, "a threshold includes its own score");
         assert_eq!(report.images_timed, 2);
         assert_eq!(report.mean_time_per_image_s, Some(1.0));
         assert_eq!(report.images_time_inconsistent, 0);

@@ -237,6 +237,20 @@ fn text(a: &EvalArgs, layout: &str, objects: &[ObjectSummary], r: &EvalReport) -
         r.picks_correct,
         r.images_with_estimates
     );
+    if r.pick_curve.iter().any(|p| p.images_picked > 0) {
+        s += "\npick only when the top estimate scores at least:\n\n| score ≥ | images picked | correct | precision | coverage |\n|---:|---:|---:|---:|---:|\n";
+        for p in &r.pick_curve {
+            s += &format!(
+                "| {:.1} | {} | {} | {} | {} |\n",
+                p.threshold,
+                p.images_picked,
+                p.picks_correct,
+                fraction(p.precision),
+                fraction(p.coverage)
+            );
+        }
+        s += "\n";
+    }
     s += &match r.mean_time_per_image_s {
         Some(t) => format!(
             "mean time       {t:.3} s per image ({} of {} images with estimates give a time)\n",
