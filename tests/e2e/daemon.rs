@@ -333,7 +333,7 @@ fn unplug_replug_heartbeat_loss_and_camera_faults() {
 
     // Heartbeat loss: a PLC that stays silent.
     let _ = plc(&pty.plc, &["--count", "0", "--heartbeat-ms", "0", "--duration-ms", "800"]);
-    d.wait_log("PLC heartbeat lost", 1, Duration::from_secs(5));
+    d.wait_log("link lost (no frame from the PLC", 1, Duration::from_secs(5));
     let (lines, _) = plc(&pty.plc, &["--count", "1", "--first-seq", "2"]);
     assert_eq!((lines[0]["seq"].as_i64(), lines[0]["code"].as_i64()), (Some(2), Some(200)), "{lines:?}\n{}", d.log());
     d.wait_log("PLC heard again", 1, Duration::from_secs(5));
@@ -357,6 +357,8 @@ fn unplug_replug_heartbeat_loss_and_camera_faults() {
     assert_eq!(count("READY=1"), 1, "{msgs:?}");
     assert!(count("WATCHDOG=1") >= 5, "the loop pings every 150 ms: {msgs:?}");
     assert!(msgs.iter().any(|m| m.starts_with("STATUS=") && m.contains("fault 1")), "{msgs:?}");
+    // The silent PLC, in the words of docs/protocol.md.
+    assert!(msgs.iter().any(|m| m.starts_with("STATUS=link lost")), "{msgs:?}");
     assert_eq!(msgs.last().map(|m| m.trim()), Some("STOPPING=1"), "{msgs:?}");
 }
 

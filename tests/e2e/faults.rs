@@ -181,7 +181,7 @@ fn fault_matrix() {
     let mut row = Row { injected: "1.2 s without heartbeats".into(), ..Row::default() };
     let (_, sum) = session(&["--heartbeat-ms", "0", "--duration-ms", "1200"], 0, &mut seq);
     row.add(&[], &sum);
-    daemon.wait_log("PLC heartbeat lost", 1, Duration::from_secs(5));
+    daemon.wait_log("link lost (no frame from the PLC", 1, Duration::from_secs(5));
     let t = Instant::now();
     let (l, sum) = session(&[], 1, &mut seq);
     daemon.wait_log("PLC heard again", 1, Duration::from_secs(5));

@@ -7,7 +7,9 @@
 //! its deadline ends the cycle with `Fault(Timeout)` or `Fault(Camera)` and
 //! the worker's eventual result for it is discarded); a pose never sent
 //! twice (a repeated `seq` is acknowledged but not answered again with a
-//! pose); heartbeats out on schedule and link-lost when the PLC's stop. The
+//! pose); heartbeats out on schedule and link-lost when the PLC's stop; a
+//! trigger that comes while the worker still stops a timed-out cycle waits
+//! for it (Busy only if that outlasts the new trigger's capture deadline). The
 //! async shell (`run.rs`) only moves bytes and frames between this and the
 //! world, so a test of this file is a test of the daemon's behaviour.
 
@@ -135,6 +137,9 @@ pub enum Event {
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Stage {
+    /// Triggered while the worker still stops a timed-out cycle: the
+    /// cycle starts once the worker reports that one finished.
+    Queued,
     Capture,
     Estimate,
 }
@@ -272,9 +277,6 @@ impl Controller {
         } else if let Some(r) = self.running {
             self.counters.busy += 1;
             refuse(self, Status::Fault(FaultCode::Busy), format!("cycle {} is still running", r.seq), out);
-        } else if let Some((busy, _)) = self.worker_busy_with {
-            self.counters.busy += 1;
-            refuse(self, Status::Fault(FaultCode::Busy), format!("still stopping the timed-out cycle {busy}"), out);
         } else if !self.known_parts.contains(&part_id) {
             refuse(
                 self,
@@ -283,15 +285,22 @@ impl Controller {
                 out,
             );
         } else {
+            // The worker may still be stopping a timed-out cycle (it stops
+            // between registrations): the trigger waits for it rather than
+            // being refused, and its deadlines count from the trigger all
+            // the same.
+            let stage = if self.worker_busy_with.is_some() { Stage::Queued } else { Stage::Capture };
             self.running = Some(Running {
                 seq,
                 part_id,
                 started_ms: now,
                 captured_at_ms: None,
-                stage: Stage::Capture,
+                stage,
                 stage_deadline_ms: now + self.timing.capture_ms.min(self.timing.budget_ms),
             });
-            out.push(Action::StartCycle { seq, part_id });
+            if stage == Stage::Capture {
+                out.push(Action::StartCycle { seq, part_id });
+            }
         }
     }
 
@@ -308,12 +317,20 @@ impl Controller {
             WorkerReport::Reloaded(_) => return,
         };
         let finished = !matches!(r, WorkerReport::Captured { .. });
-        let Some(run) = self.running.filter(|run| run.seq == seq) else {
+        // While the worker stops a timed-out cycle, every report of its seq
+        // is that cycle's (a retry of the seq waits, queued, until it ends).
+        let stopping = self.worker_busy_with.is_some_and(|(s, _)| s == seq);
+        let Some(run) = self.running.filter(|run| run.seq == seq && !stopping) else {
             // A report for a cycle that already ended: discard, never send.
-            if finished && self.worker_busy_with.is_some_and(|(s, _)| s == seq) {
-                self.worker_busy_with = None;
-            }
             if finished {
+                if stopping {
+                    self.worker_busy_with = None;
+                    // The worker is free: a trigger waiting for it starts.
+                    if let Some(q) = self.running.filter(|q| q.stage == Stage::Queued) {
+                        self.running = Some(Running { stage: Stage::Capture, ..q });
+                        out.push(Action::StartCycle { seq: q.seq, part_id: q.part_id });
+                    }
+                }
                 self.counters.late_discarded += 1;
                 out.push(Action::Event(Event::LateResultDiscarded { seq }));
             }
@@ -376,9 +393,22 @@ impl Controller {
     fn on_time(&mut self, now: Millis, out: &mut Vec<Action>) {
         if let Some(run) = self.running.filter(|r| now >= r.stage_deadline_ms) {
             self.running = None;
-            self.worker_busy_with = Some((run.seq, now));
-            out.push(Action::Cancel { seq: run.seq });
+            if run.stage == Stage::Queued {
+                // Never started: nothing to cancel.
+                self.counters.busy += 1;
+            } else {
+                self.worker_busy_with = Some((run.seq, now));
+                out.push(Action::Cancel { seq: run.seq });
+            }
             let (status, text) = match run.stage {
+                Stage::Queued => (
+                    Status::Fault(FaultCode::Busy),
+                    format!(
+                        "the timed-out cycle {} was still stopping {} ms after this trigger",
+                        self.worker_busy_with.map_or(0, |(s, _)| s),
+                        now - run.started_ms
+                    ),
+                ),
                 Stage::Capture => {
                     (Status::Fault(FaultCode::Camera), format!("capture timed out after {} ms", now - run.started_ms))
                 }
@@ -548,13 +578,63 @@ mod tests {
         assert!(a.contains(&Action::Cancel { seq: 1 }));
         let r = results(&a);
         assert_eq!((r.len(), r[0].status, r[0].grasp), (1, Status::Fault(FaultCode::Timeout), None));
-        // While the worker is still stopping, a new trigger is refused as busy…
-        let r = results(&c.handle(750, Input::Received(Message::Trigger { seq: 2, part_id: 1 })));
-        assert_eq!(r[0].status, Status::Fault(FaultCode::Busy));
-        // …the late pose is dropped, and then the next trigger runs.
-        assert!(results(&c.handle(800, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }))).is_empty());
-        let a = c.handle(810, Input::Received(Message::Trigger { seq: 3, part_id: 1 }));
+        // While the worker is still stopping, a new trigger is acknowledged
+        // and waits (no Busy)…
+        let a = c.handle(750, Input::Received(Message::Trigger { seq: 2, part_id: 1 }));
+        assert!(results(&a).is_empty() && a.contains(&Action::Send { msg: Message::Ack { seq: 2 }, expires_ms: 800 }));
+        assert!(!a.iter().any(|x| matches!(x, Action::StartCycle { .. })));
+        // …the late pose is dropped, and the waiting trigger's cycle starts.
+        let a = c.handle(800, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }));
+        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 2, part_id: 1 }));
+        c.handle(850, Input::Worker(WorkerReport::Captured { seq: 2 }));
+        let r = results(&c.handle(900, Input::Worker(WorkerReport::Done { seq: 2, outcome: pick() })));
+        // Its cycle time counts from its trigger.
+        assert_eq!((r.len(), r[0].seq, r[0].status, r[0].cycle_ms), (1, 2, Status::Ok, 150));
+        let a = c.handle(910, Input::Received(Message::Trigger { seq: 3, part_id: 1 }));
         assert!(a.contains(&Action::StartCycle { seq: 3, part_id: 1 }));
+    }
+
+    #[test]
+    fn a_trigger_waiting_for_a_stopping_cycle_is_busy_only_at_its_capture_deadline() {
+        let mut c = ctl();
+        c.handle(0, Input::Received(Message::Trigger { seq: 1, part_id: 1 }));
+        c.handle(100, Input::Worker(WorkerReport::Captured { seq: 1 }));
+        c.handle(700, Input::Tick); // Fault(Timeout), the worker goes on stopping
+        c.handle(750, Input::Received(Message::Trigger { seq: 2, part_id: 1 }));
+        // A second trigger while one waits is refused at once.
+        let r = results(&c.handle(760, Input::Received(Message::Trigger { seq: 3, part_id: 1 })));
+        assert_eq!((r[0].seq, r[0].status), (3, Status::Fault(FaultCode::Busy)));
+        // Capture deadline of seq 2: 750 + 300.
+        assert!(results(&c.handle(1049, Input::Tick)).is_empty());
+        let a = c.handle(1050, Input::Tick);
+        let r = results(&a);
+        assert_eq!((r.len(), r[0].seq, r[0].status), (1, 2, Status::Fault(FaultCode::Busy)));
+        assert!(!a.iter().any(|x| matches!(x, Action::Cancel { .. })), "seq 2 never started: {a:?}");
+        // The stuck cycle ends at last: nothing starts, nothing is sent.
+        let a = c.handle(1200, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }));
+        assert!(results(&a).is_empty() && !a.iter().any(|x| matches!(x, Action::StartCycle { .. })));
+        let a = c.handle(1210, Input::Received(Message::Trigger { seq: 4, part_id: 1 }));
+        assert!(a.contains(&Action::StartCycle { seq: 4, part_id: 1 }));
+    }
+
+    #[test]
+    fn a_retried_seq_waits_for_its_timed_out_namesake() {
+        // Capture timed out; the PLC retries the same seq (allowed after a
+        // fault) while the worker still holds the old capture.
+        let mut c = ctl();
+        c.handle(0, Input::Received(Message::Trigger { seq: 7, part_id: 1 }));
+        assert_eq!(results(&c.handle(300, Input::Tick))[0].status, Status::Fault(FaultCode::Camera));
+        let a = c.handle(320, Input::Received(Message::Trigger { seq: 7, part_id: 1 }));
+        assert!(results(&a).is_empty() && !a.iter().any(|x| matches!(x, Action::StartCycle { .. })));
+        // The old cycle's late capture and its end are the old cycle's, not the retry's.
+        let a = c.handle(350, Input::Worker(WorkerReport::Captured { seq: 7 }));
+        assert!(results(&a).is_empty() && !a.iter().any(|x| matches!(x, Action::StartCycle { .. })), "{a:?}");
+        let a = c.handle(360, Input::Worker(WorkerReport::Done { seq: 7, outcome: pick() }));
+        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 7, part_id: 1 }));
+        c.handle(400, Input::Worker(WorkerReport::Captured { seq: 7 }));
+        let r = results(&c.handle(500, Input::Worker(WorkerReport::Done { seq: 7, outcome: pick() })));
+        assert_eq!((r.len(), r[0].status, r[0].cycle_ms), (1, Status::Ok, 180));
+        assert_eq!(c.counters.late_discarded, 1);
     }
 
     #[test]

@@ -299,16 +299,7 @@ pub async fn serve(
                             last_cycle = Some(cycle_times(cycle_ms, capture_ms));
                         }
                         if let Event::CycleDone { .. } | Event::LinkLost { .. } | Event::LinkRestored = ev {
-                            let c = ctl.counters;
-                            let link = if ctl.link_lost() { "PLC silent" } else { "PLC ok" };
-                            notifier.status(&format!(
-                                "{link}; cycles {} (ok {}, no-pick {}, fault {}){}",
-                                c.ok + c.no_pick + c.faults,
-                                c.ok,
-                                c.no_pick,
-                                c.faults,
-                                last_cycle.as_deref().map(|t| format!("; last cycle {t}")).unwrap_or_default()
-                            ));
+                            notifier.status(&status_line(ctl.link_lost(), &ctl.counters, last_cycle.as_deref()));
                         }
                         on_event(&ev);
                     }
@@ -337,6 +328,21 @@ pub async fn serve(
     Ok(ctl.counters)
 }
 
+/// The STATUS line after a cycle or a change of the link: the link first
+/// ("link lost" as docs/protocol.md says), then the counts and the last
+/// cycle's times.
+fn status_line(link_lost: bool, c: &crate::serve::cycle::Counters, last_cycle: Option<&str>) -> String {
+    let link = if link_lost { "link lost (PLC silent)" } else { "link ok" };
+    format!(
+        "{link}; cycles {} (ok {}, no-pick {}, fault {}){}",
+        c.ok + c.no_pick + c.faults,
+        c.ok,
+        c.no_pick,
+        c.faults,
+        last_cycle.map(|t| format!("; last cycle {t}")).unwrap_or_default()
+    )
+}
+
 /// A cycle's time as STATUS shows it: the whole, and capture apart from
 /// vision.
 fn cycle_times(cycle_ms: u64, capture_ms: Option<u64>) -> String {
@@ -359,8 +365,10 @@ fn log_event(ev: &Event) {
                 _ => tracing::info!(status = %status, cycle_ms, capture_ms, vision_ms, candidates, score, "{text}"),
             }
         }
-        Event::LinkLost { silent_ms } => tracing::warn!(silent_ms, "PLC heartbeat lost"),
-        Event::LinkRestored => tracing::info!("PLC heard again"),
+        Event::LinkLost { silent_ms } => {
+            tracing::warn!(silent_ms, "link lost (no frame from the PLC for {:.1} s)", *silent_ms as f64 / 1e3)
+        }
+        Event::LinkRestored => tracing::info!("link restored (PLC heard again)"),
         Event::LateResultDiscarded { seq } => tracing::warn!(seq, "late result discarded"),
         Event::Reloaded(r) => {
             for (id, model) in &r.changed {
@@ -380,6 +388,16 @@ fn log_event(ev: &Event) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn status_says_link_lost_as_the_protocol_document_does() {
+        let c = crate::serve::cycle::Counters { ok: 2, faults: 1, ..Default::default() };
+        let lost = status_line(true, &c, Some("900 ms (capture 100 ms, vision 800 ms)"));
+        assert!(lost.starts_with("link lost"), "{lost}");
+        assert!(lost.contains("cycles 3 (ok 2, no-pick 0, fault 1); last cycle 900 ms"), "{lost}");
+        let ok = status_line(false, &c, None);
+        assert!(ok.starts_with("link ok") && !ok.contains("lost"), "{ok}");
+    }
 
     #[test]
     fn hand_eye_files_are_read_as_calibrate_writes_them_and_flat() {

@@ -450,10 +450,16 @@ pub fn run_worker(
             }
         };
         tracing::debug!(frame = %capture.name, "captured");
-        if reports.send(WorkerReport::Captured { seq }).is_err() || cancel.is_cancelled(seq) {
+        if reports.send(WorkerReport::Captured { seq }).is_err() {
             continue;
         }
-        let outcome = estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq));
+        // A cycle cancelled during its capture still ends with a report: it
+        // tells the controller the worker is free again (and is discarded).
+        let outcome = if cancel.is_cancelled(seq) {
+            Outcome::Fault { code: FaultCode::Timeout, text: "cancelled during the capture".into() }
+        } else {
+            estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq))
+        };
         let _ = reports.send(WorkerReport::Done { seq, outcome });
         camera.prepare_next();
     }
@@ -463,6 +469,79 @@ pub fn run_worker(
 mod tests {
     use super::*;
     use nalgebra::{Translation3, Vector3};
+
+    /// A camera whose capture outlasts the controller's patience: the
+    /// cycle is cancelled while it captures.
+    struct CancelledWhileCapturing(CancelFlag);
+
+    impl Camera for CancelledWhileCapturing {
+        fn capture(&mut self) -> Result<Capture> {
+            self.0.cancel(5);
+            let intrinsics = zerobp_core::geometry::camera::Intrinsics {
+                width: 2,
+                height: 2,
+                fx: 100.0,
+                fy: 100.0,
+                cx: 1.0,
+                cy: 1.0,
+            };
+            let depth = zerobp_core::frame::depth::DepthFrame::try_new(intrinsics, vec![1.0; 4])?;
+            Ok(Capture { depth, name: "late".into(), bin: None })
+        }
+        fn describe(&self) -> String {
+            "cancelled while capturing".into()
+        }
+    }
+
+    struct NeverEstimates;
+
+    impl Estimator for NeverEstimates {
+        fn preload(&mut self, _: u16) -> Result<()> {
+            Ok(())
+        }
+        fn estimate(&mut self, _: &Capture, _: u16, _: &(dyn Fn() -> bool + Sync)) -> Outcome {
+            Outcome::Pick {
+                grasp: PoseMm { x_mm: 0.0, y_mm: 0.0, z_mm: 0.0, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0 },
+                score: 1.0,
+                candidates: 1,
+            }
+        }
+        fn begin_reload(&self) -> Box<dyn FnOnce() -> PreparedReload + Send> {
+            Box::new(|| PreparedReload { table: Err("no store".into()), loaded: HashMap::new() })
+        }
+        fn finish_reload(&mut self, _: PreparedReload) -> ReloadReport {
+            ReloadReport::default()
+        }
+        fn part_ids(&self) -> BTreeSet<u16> {
+            BTreeSet::from([1])
+        }
+    }
+
+    #[test]
+    fn a_cycle_cancelled_during_its_capture_still_reports_its_end() {
+        // Without the final report the controller would wait for this
+        // worker forever (every later trigger Busy, then the watchdog).
+        let cancel = CancelFlag::default();
+        let (job_tx, job_rx) = std::sync::mpsc::channel();
+        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
+        job_tx.send(Job::Cycle { seq: 5, part_id: 1 }).expect("queue the job");
+        job_tx.send(Job::Stop).expect("queue the stop");
+        let camera = Box::new(CancelledWhileCapturing(cancel.clone()));
+        run_worker(camera, Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel);
+        let mut reports = Vec::new();
+        while let Ok(r) = rep_rx.try_recv() {
+            reports.push(r);
+        }
+        assert_eq!(reports.len(), 2, "{reports:?}");
+        assert_eq!(reports[0], WorkerReport::Captured { seq: 5 });
+        assert!(
+            matches!(
+                &reports[1],
+                WorkerReport::Done { seq: 5, outcome: Outcome::Fault { code: FaultCode::Timeout, .. } }
+            ),
+            "the end is reported, without a pose: {reports:?}"
+        );
+    }
 
     #[test]
     fn poses_go_out_in_mm_with_w_non_negative() {
