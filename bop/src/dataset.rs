@@ -521,6 +521,58 @@ pub fn read_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, BopErro
     Ok(infos)
 }
 
+/// One entry of BOP's `test_targets*.json` (e.g. `test_targets_bop19.json`
+/// in the dataset root): an object to look for in an image, and, where
+/// given, how many of it are there. A recording of one's own says with it
+/// which parts to look for without any ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TestTarget {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub obj_id: u32,
+    /// BOP 19's lists give it; BOP 24's detection lists do not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inst_count: Option<u32>,
+}
+
+/// The dataset root's target list: `test_targets*.json`, the last by name
+/// when there are several (BOP 24's after BOP 19's); `None` when there is
+/// none.
+pub fn find_test_targets(dataset_root: &Path) -> Result<Option<PathBuf>, BopError> {
+    let entries =
+        std::fs::read_dir(dataset_root).map_err(|source| BopError::Read { path: dataset_root.to_owned(), source })?;
+    let mut found = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|source| BopError::Read { path: dataset_root.to_owned(), source })?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if name.starts_with("test_targets") && name.ends_with(".json") && entry.path().is_file() {
+            found.push(entry.path());
+        }
+    }
+    found.sort();
+    Ok(found.pop())
+}
+
+/// Reads a `test_targets*.json`: a JSON list of
+/// `{"scene_id", "im_id", "obj_id", "inst_count"}`.
+pub fn read_test_targets(path: &Path) -> Result<Vec<TestTarget>, BopError> {
+    let targets: Vec<TestTarget> = read_json(path, "BOP test_targets list")?;
+    if targets.is_empty() {
+        return Err(BopError::Invalid { path: path.to_owned(), detail: "the list names no targets".into() });
+    }
+    if let Some(t) = targets.iter().find(|t| t.inst_count == Some(0)) {
+        return Err(BopError::Invalid {
+            path: path.to_owned(),
+            detail: format!(
+                "scene {} image {} object {}: inst_count must be at least 1",
+                t.scene_id, t.im_id, t.obj_id
+            ),
+        });
+    }
+    Ok(targets)
+}
+
 /// One image of a dataset: where its files are and its ground truth.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameRef {
@@ -542,12 +594,36 @@ pub struct Dataset {
     split: String,
     scene_ids: Vec<u32>,
     frames: Vec<FrameRef>,
+    /// Scenes without `scene_gt.json` (only with [`Dataset::open_recording`]).
+    without_gt: Vec<u32>,
+}
+
+/// Whether a scene must have its ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum GroundTruth {
+    Required,
+    Optional,
 }
 
 impl Dataset {
     /// Indexes every scene of `<root>/<split>` (directories named by a
     /// number), sorted by scene and image id, and validates the scene files.
+    /// Every scene must have its ground truth (`scene_gt.json`): for
+    /// scoring.
     pub fn open(root: &Path, split: &str) -> Result<Dataset, BopError> {
+        Self::open_with(root, split, GroundTruth::Required)
+    }
+
+    /// As [`Dataset::open`], but a scene may lack `scene_gt.json` (and
+    /// `scene_gt_info.json`, `mask_visib/`), as a recording of one's own
+    /// has none: its frames have no `gt`, and
+    /// [`Dataset::scenes_without_gt`] lists it. For estimating, never for
+    /// scoring.
+    pub fn open_recording(root: &Path, split: &str) -> Result<Dataset, BopError> {
+        Self::open_with(root, split, GroundTruth::Optional)
+    }
+
+    fn open_with(root: &Path, split: &str, ground_truth: GroundTruth) -> Result<Dataset, BopError> {
         let split_dir = root.join(split);
         let entries = std::fs::read_dir(&split_dir).map_err(|source| {
             if source.kind() == std::io::ErrorKind::NotFound {
@@ -578,10 +654,27 @@ impl Dataset {
             });
         }
         let mut frames = Vec::new();
+        let mut without_gt = Vec::new();
         for &scene_id in &scene_ids {
-            frames.extend(read_scene(&scene_dir(root, split, scene_id), scene_id)?);
+            let dir = scene_dir(root, split, scene_id);
+            if ground_truth == GroundTruth::Optional && !dir.join("scene_gt.json").exists() {
+                without_gt.push(scene_id);
+                frames.extend(read_scene_cameras(&dir, scene_id)?);
+            } else {
+                frames.extend(read_scene(&dir, scene_id)?);
+            }
         }
-        Ok(Dataset { root: root.to_owned(), split: split.to_owned(), scene_ids, frames })
+        Ok(Dataset { root: root.to_owned(), split: split.to_owned(), scene_ids, frames, without_gt })
+    }
+
+    /// The scenes opened without ground truth ([`Dataset::open_recording`]).
+    pub fn scenes_without_gt(&self) -> &[u32] {
+        &self.without_gt
+    }
+
+    /// The `scene_gt.json` a scene has or would have.
+    pub fn scene_gt_path(&self, scene_id: u32) -> PathBuf {
+        scene_dir(&self.root, &self.split, scene_id).join("scene_gt.json")
     }
 
     pub fn root(&self) -> &Path {
@@ -612,8 +705,9 @@ impl Dataset {
     }
 }
 
-/// Reads and cross-checks the JSON files of one scene.
-fn read_scene(dir: &Path, scene_id: u32) -> Result<Vec<FrameRef>, BopError> {
+/// The frames of a scene from its `scene_camera.json` alone, without
+/// ground truth (validated cameras).
+fn read_scene_cameras(dir: &Path, scene_id: u32) -> Result<Vec<FrameRef>, BopError> {
     let camera_path = dir.join("scene_camera.json");
     if !camera_path.exists() && dir.join("depth").is_dir() {
         return Err(BopError::Missing {
@@ -622,7 +716,37 @@ fn read_scene(dir: &Path, scene_id: u32) -> Result<Vec<FrameRef>, BopError> {
         });
     }
     let cameras: BTreeMap<u32, CameraParams> = read_json(&camera_path, "BOP scene_camera.json")?;
+    let mut frames = Vec::with_capacity(cameras.len());
+    for (im_id, camera) in cameras {
+        if let Some(p) = camera.problem() {
+            return Err(BopError::Invalid { path: camera_path, detail: format!("image {im_id}: {p}") });
+        }
+        frames.push(FrameRef {
+            scene_id,
+            im_id,
+            depth_path: dir.join("depth").join(format!("{im_id:06}.png")),
+            mask_visib_paths: Vec::new(),
+            camera,
+            gt: Vec::new(),
+            gt_info: Vec::new(),
+        });
+    }
+    Ok(frames)
+}
+
+/// Reads and cross-checks the JSON files of one scene.
+fn read_scene(dir: &Path, scene_id: u32) -> Result<Vec<FrameRef>, BopError> {
+    let cameras: BTreeMap<u32, CameraParams> =
+        read_scene_cameras(dir, scene_id)?.into_iter().map(|f| (f.im_id, f.camera)).collect();
     let gt_path = dir.join("scene_gt.json");
+    if !gt_path.exists() {
+        return Err(BopError::Missing {
+            path: gt_path,
+            what: "the scene's ground truth (BOP scene_gt.json), which scoring needs; a recording without it \
+                   can still be estimated (zerobp estimate --obj-id N, or a test_targets*.json)"
+                .into(),
+        });
+    }
     let gts: BTreeMap<u32, Vec<GtPose>> = read_json(&gt_path, "BOP scene_gt.json")?;
     let info_path = dir.join("scene_gt_info.json");
     let infos: Option<BTreeMap<u32, Vec<GtInfo>>> =
@@ -642,9 +766,6 @@ fn read_scene(dir: &Path, scene_id: u32) -> Result<Vec<FrameRef>, BopError> {
     }
     let mut frames = Vec::with_capacity(cameras.len());
     for (im_id, camera) in cameras {
-        if let Some(p) = camera.problem() {
-            return Err(BopError::Invalid { path: camera_path, detail: format!("image {im_id}: {p}") });
-        }
         let gt = gts.get(&im_id).cloned().unwrap_or_default();
         if let Some(k) = gt.iter().position(|g| g.camera_from_model().is_none()) {
             return Err(BopError::Invalid {
@@ -874,6 +995,55 @@ mod tests {
         assert!(text.contains("\"12\": [{\"obj_id\":1,\"cam_R_m2c\":["), "{text}");
         let text = std::fs::read_to_string(dir.path().join("test/000001/scene_camera.json")).expect("read");
         assert!(text.contains("\"cam_K\"") && text.contains("\"cam_R_w2c\"") && text.contains("\"depth_scale\":0.1"));
+    }
+
+    #[test]
+    fn a_recording_opens_without_ground_truth_and_scoring_refuses_it() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut w = SceneWriter::create(dir.path(), "test", 2).expect("create");
+        w.write_frame(&frame(0)).expect("frame 0");
+        w.finish().expect("finish");
+        let scene = dir.path().join("test/000002");
+        for f in ["scene_gt.json", "scene_gt_info.json"] {
+            std::fs::remove_file(scene.join(f)).expect("remove the ground truth");
+        }
+        std::fs::remove_dir_all(scene.join("mask_visib")).expect("remove the masks");
+        let e = Dataset::open(dir.path(), "test").expect_err("scoring needs scene_gt.json").to_string();
+        assert!(e.contains("000002/scene_gt.json"), "{e}");
+        let ds = Dataset::open_recording(dir.path(), "test").expect("a recording opens");
+        assert_eq!(ds.scenes_without_gt(), &[2]);
+        assert!(ds.scene_gt_path(2).ends_with("test/000002/scene_gt.json"));
+        let f = &ds.frames()[0];
+        assert_eq!((f.scene_id, f.im_id, f.gt.len(), f.mask_visib_paths.len()), (2, 0, 0, 0));
+        assert_eq!(ds.read_depth_mm(f).expect("depth").depth_mm[0], 0.0);
+        // A dataset with its ground truth opens the same either way.
+        let mut w = SceneWriter::create(dir.path(), "test", 3).expect("create");
+        w.write_frame(&frame(1)).expect("frame 1");
+        w.finish().expect("finish");
+        let ds = Dataset::open_recording(dir.path(), "test").expect("open");
+        assert_eq!(ds.scenes_without_gt(), &[2]);
+        assert_eq!(ds.frames()[1].gt.len(), 2);
+    }
+
+    #[test]
+    fn test_targets_are_found_and_read() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        assert_eq!(find_test_targets(dir.path()).expect("read dir"), None);
+        let bop19 = dir.path().join("test_targets_bop19.json");
+        std::fs::write(&bop19, r#"[{"im_id": 3, "inst_count": 2, "obj_id": 7, "scene_id": 1}]"#).expect("write");
+        assert_eq!(find_test_targets(dir.path()).expect("find"), Some(bop19.clone()));
+        let t = read_test_targets(&bop19).expect("read");
+        assert_eq!(t, vec![TestTarget { scene_id: 1, im_id: 3, obj_id: 7, inst_count: Some(2) }]);
+        let bop24 = dir.path().join("test_targets_bop24.json");
+        std::fs::write(&bop24, r#"[{"im_id": 3, "obj_id": 8, "scene_id": 1}]"#).expect("write");
+        assert_eq!(find_test_targets(dir.path()).expect("find"), Some(bop24.clone()));
+        assert_eq!(read_test_targets(&bop24).expect("read")[0].inst_count, None);
+        std::fs::write(&bop24, "[]").expect("write");
+        let e = read_test_targets(&bop24).expect_err("empty").to_string();
+        assert!(e.contains("test_targets_bop24.json") && e.contains("no targets"), "{e}");
+        std::fs::write(&bop24, r#"[{"im_id": 3, "scene_id": 1}]"#).expect("write");
+        let e = read_test_targets(&bop24).expect_err("no obj_id").to_string();
+        assert!(e.contains("test_targets_bop24.json") && e.contains("obj_id"), "{e}");
     }
 
     #[test]

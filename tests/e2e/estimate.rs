@@ -31,6 +31,8 @@ fn estimate_writes_results_that_eval_reads() {
     assert!(o.status.success(), "{:?}", text(&o));
     assert!(text(&o).0.contains("pick precision"), "{:?}", text(&o));
 
+    own_recording_without_ground_truth(&ds, dir.path(), rows.len());
+
     // Single-frame mode on the same image: a depth PNG, camera.json and the mesh.
     let depth = ds.join("test/000001/depth/000000.png");
     let intr = ds.join("camera.json");
@@ -99,4 +101,62 @@ fn bare_output_file_names_are_written_in_the_working_directory() {
         .expect("estimate");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(dir.path().join("x.csv").is_file());
+}
+
+/// The same frame as a recording of one's own: a copy of the dataset
+/// without scene_gt.json, scene_gt_info.json and masks. `with_gt` is how
+/// many estimates the dataset with ground truth gave.
+fn own_recording_without_ground_truth(ds: &std::path::Path, dir: &std::path::Path, with_gt: usize) {
+    let own = dir.join("own");
+    let o = std::process::Command::new("cp").args(["-r"]).arg(ds).arg(&own).output().expect("cp");
+    assert!(o.status.success(), "{o:?}");
+    let scene = own.join("test/000001");
+    std::fs::remove_file(scene.join("scene_gt.json")).expect("remove scene_gt.json");
+    std::fs::remove_file(scene.join("scene_gt_info.json")).expect("remove scene_gt_info.json");
+    std::fs::remove_dir_all(scene.join("mask_visib")).expect("remove the masks");
+    let csv = dir.join("own.csv");
+    let estimate = |extra: &[&str]| {
+        let mut args = vec!["estimate", "--scene", own.to_str().expect("utf8"), "--out", csv.to_str().expect("utf8")];
+        args.extend_from_slice(&["--calibrated-bin"]);
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    // Nothing says what to look for: the error names the file and the ways out.
+    let o = estimate(&[]);
+    let (_, err) = text(&o);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("000001/scene_gt.json") && err.contains("--obj-id N") && err.contains("test_targets"),
+        "{err}"
+    );
+    // The oracle diagnostic needs the ground truth and says so.
+    let o = estimate(&["--obj-id", "1", "--oracle-segments"]);
+    let (_, err) = text(&o);
+    assert!(!o.status.success() && err.contains("--oracle-segments") && err.contains("scene_gt.json"), "{err}");
+    // --obj-id: the same estimates as with the ground truth's object list.
+    let o = estimate(&["--obj-id", "1"]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let rows = zerobp_bop::results::read_results_csv(&csv).expect("valid CSV");
+    assert_eq!(rows.len(), with_gt);
+    assert!(rows.iter().all(|r| (r.scene_id, r.im_id, r.obj_id) == (1, 0, 1)));
+    // BOP's target list in the dataset root does the same.
+    std::fs::write(
+        own.join("test_targets_bop19.json"),
+        r#"[{"scene_id": 1, "im_id": 0, "obj_id": 1, "inst_count": 4}]"#,
+    )
+    .expect("write the targets");
+    let o = estimate(&[]);
+    let (_, err) = text(&o);
+    assert!(o.status.success() && err.contains("test_targets_bop19.json: 1 of 1 frames listed"), "{err}");
+    assert_eq!(zerobp_bop::results::read_results_csv(&csv).expect("valid CSV").len(), with_gt);
+    // A list that names no frame of the dataset is refused by name.
+    std::fs::write(own.join("test_targets_bop19.json"), r#"[{"scene_id": 9, "im_id": 0, "obj_id": 1}]"#)
+        .expect("write the targets");
+    let o = estimate(&[]);
+    let (_, err) = text(&o);
+    assert!(!o.status.success() && err.contains("test_targets_bop19.json lists none of the 1 frames"), "{err}");
+    // Scoring still needs the ground truth, and names it.
+    let o = run(&["eval", "--dataset", own.to_str().expect("utf8"), "--results", csv.to_str().expect("utf8")]);
+    let (out, err) = text(&o);
+    assert!(!o.status.success() && err.contains("scene_gt.json"), "{out}{err}");
 }

@@ -1,6 +1,12 @@
 //! `zerobp estimate`: the zero-shot pose pipeline on the frames of a BOP
 //! dataset — bin, segmentation, PAC registration (handcrafted FPFH backend),
 //! verification — writing a BOP result CSV and overlay pictures.
+//!
+//! The objects to look for in a frame are `--obj-id N`, else those of the
+//! dataset's `test_targets*.json` (BOP's target lists), else those of the
+//! scene's ground truth (the synthetic bins `zerobp synth` writes): a
+//! recording of one's own needs no ground truth, only `scene_camera.json`
+//! and its depth images. Ground truth is read only for `--oracle-segments`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -8,7 +14,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use zerobp_bop::dataset::{Dataset, FrameRef, model_path};
+use zerobp_bop::dataset::{Dataset, FrameRef, find_test_targets, model_path, read_test_targets};
 use zerobp_bop::frames::{load_frame, read_depth_files, recorded_bin};
 use zerobp_bop::results::{PoseEstimate, write_results_csv};
 use zerobp_core::frame::bin::BinPrior;
@@ -33,9 +39,12 @@ pub struct EstimateArgs {
     /// …and the part's CAD mesh (STL, PLY or OBJ, mm).
     #[arg(long)]
     cad: Option<PathBuf>,
-    /// obj_id written to the result CSV in single-frame mode.
-    #[arg(long, default_value_t = 1)]
-    obj_id: u32,
+    /// The object to look for. With --scene: the part models/obj_N.ply, in
+    /// every frame (default: the objects of the dataset's
+    /// test_targets*.json, else of its scene_gt.json). Single-frame mode:
+    /// the obj_id written to the result CSV (default 1).
+    #[arg(long)]
+    obj_id: Option<u32>,
     #[arg(long, default_value = "test")]
     split: String,
     /// Result CSV (BOP format).
@@ -65,7 +74,7 @@ pub struct EstimateArgs {
     /// Diagnostic: register the ground-truth visible masks (instances at
     /// least 10 % visible) instead of the segments, to measure the
     /// registration alone, without segmentation errors. Never a result to
-    /// quote as the pipeline's.
+    /// quote as the pipeline's. Needs the scenes' ground truth.
     #[arg(long)]
     oracle_segments: bool,
     /// Only these scenes (comma-separated ids).
@@ -172,6 +181,66 @@ fn register_frame(
     Ok((r.candidates.into_iter().map(|c| (c.camera_from_model, c.score)).collect(), r.registrations))
 }
 
+/// Where the objects to look for in each frame come from.
+#[derive(Debug, PartialEq)]
+enum Targets {
+    /// `--obj-id N`: that object in every frame.
+    One(u32),
+    /// BOP's target list: the objects per (scene, image); frames it does
+    /// not list are skipped.
+    Listed { path: PathBuf, by_frame: BTreeMap<(u32, u32), Vec<u32>> },
+    /// The objects of each frame's ground truth (synthetic bins).
+    GroundTruth,
+}
+
+impl Targets {
+    /// `--obj-id`, else `test_targets*.json` in the dataset root, else the
+    /// ground truth if every scene has it; else an error saying what to add.
+    fn resolve(obj_id: Option<u32>, ds: &Dataset) -> Result<Targets> {
+        if let Some(id) = obj_id {
+            return Ok(Targets::One(id));
+        }
+        let root = ds.root();
+        if let Some(path) = find_test_targets(root)? {
+            let mut by_frame: BTreeMap<(u32, u32), Vec<u32>> = BTreeMap::new();
+            for t in read_test_targets(&path)? {
+                by_frame.entry((t.scene_id, t.im_id)).or_default().push(t.obj_id);
+            }
+            for ids in by_frame.values_mut() {
+                ids.sort_unstable();
+                ids.dedup();
+            }
+            return Ok(Targets::Listed { path, by_frame });
+        }
+        match ds.scenes_without_gt().first() {
+            None => Ok(Targets::GroundTruth),
+            Some(&scene) => anyhow::bail!(
+                "{}: no objects to look for: the dataset has no test_targets*.json and {} is missing. \
+                 Give --obj-id N (the part {}), or list the objects per image in {} as BOP does: \
+                 [{{\"scene_id\": {scene}, \"im_id\": 0, \"obj_id\": N, \"inst_count\": 1}}, …]",
+                root.display(),
+                ds.scene_gt_path(scene).display(),
+                root.join("models").join("obj_NNNNNN.ply").display(),
+                root.join("test_targets_bop19.json").display()
+            ),
+        }
+    }
+
+    /// The objects to look for in `f`, sorted.
+    fn of(&self, f: &FrameRef) -> Vec<u32> {
+        match self {
+            Targets::One(id) => vec![*id],
+            Targets::Listed { by_frame, .. } => by_frame.get(&(f.scene_id, f.im_id)).cloned().unwrap_or_default(),
+            Targets::GroundTruth => {
+                let mut ids: Vec<u32> = f.gt.iter().map(|g| g.obj_id).collect();
+                ids.sort_unstable();
+                ids.dedup();
+                ids
+            }
+        }
+    }
+}
+
 /// Single-frame mode: one depth PNG, its intrinsics, one CAD part.
 fn run_single(a: &EstimateArgs, depth: &Path, params: &PipelineParams) -> Result<()> {
     let (Some(intr_path), Some(cad)) = (&a.intrinsics, &a.cad) else {
@@ -184,15 +253,16 @@ fn run_single(a: &EstimateArgs, depth: &Path, params: &PipelineParams) -> Result
     let what = depth.display().to_string();
     let (_, segs) = segment_frame(&df, &BinPrior::Detect, Some(model.diameter_m), params)
         .with_context(|| format!("bin of {what}"))?;
-    let (poses, _) = register_frame(&df, &segs, &model, params, a, "000000_000000_000001")?;
+    let obj_id = a.obj_id.unwrap_or(1);
+    let (poses, _) = register_frame(&df, &segs, &model, params, a, &format!("000000_000000_{obj_id:06}"))?;
     let dt = t.elapsed().as_secs_f64();
     let results: Vec<PoseEstimate> =
-        poses.iter().map(|(p, s)| PoseEstimate::from_camera_from_model(0, 0, a.obj_id, *s, p, dt)).collect();
+        poses.iter().map(|(p, s)| PoseEstimate::from_camera_from_model(0, 0, obj_id, *s, p, dt)).collect();
     write_results_csv(out, &results)?;
     if let Some(dir) = &a.overlay_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let models = BTreeMap::from([(a.obj_id, model)]);
-        let est: Vec<(u32, Rigid3, f64)> = poses.iter().map(|(p, s)| (a.obj_id, *p, *s)).collect();
+        let models = BTreeMap::from([(obj_id, model)]);
+        let est: Vec<(u32, Rigid3, f64)> = poses.iter().map(|(p, s)| (obj_id, *p, *s)).collect();
         let path = dir.join("000000_000000.png");
         overlay(&df, &est, &models).save(&path).with_context(|| format!("cannot write {}", path.display()))?;
     }
@@ -213,22 +283,43 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
         anyhow::bail!("give --scene DATASET or --depth PNG --intrinsics FILE --cad MESH")
     };
     let out = a.out()?;
-    let ds = Dataset::open(root, &a.split)?;
-    let frames: Vec<&FrameRef> = ds
-        .frames()
-        .iter()
-        .filter(|f| a.scenes.is_empty() || a.scenes.contains(&f.scene_id))
-        .take(a.limit.unwrap_or(usize::MAX))
-        .collect();
+    // Ground truth is not needed to estimate (a recording has none).
+    let ds = Dataset::open_recording(root, &a.split)?;
+    if a.oracle_segments
+        && let Some(&scene) = ds.scenes_without_gt().first()
+    {
+        anyhow::bail!(
+            "--oracle-segments registers the ground-truth masks, but {} is missing: the diagnostic needs a \
+             dataset with ground truth (zerobp synth writes one); leave the option out to estimate",
+            ds.scene_gt_path(scene).display()
+        );
+    }
+    let targets = Targets::resolve(a.obj_id, &ds)?;
+    let chosen: Vec<&FrameRef> =
+        ds.frames().iter().filter(|f| a.scenes.is_empty() || a.scenes.contains(&f.scene_id)).collect();
+    let frames: Vec<&FrameRef> = match &targets {
+        Targets::Listed { path, .. } => {
+            let listed: Vec<&FrameRef> = chosen.iter().copied().filter(|f| !targets.of(f).is_empty()).collect();
+            anyhow::ensure!(
+                !listed.is_empty(),
+                "{} lists none of the {} frames of {} (its scene_id / im_id must match the scene folders and \
+                 scene_camera.json)",
+                path.display(),
+                chosen.len(),
+                root.join(&a.split).display()
+            );
+            eprintln!("objects from {}: {} of {} frames listed", path.display(), listed.len(), chosen.len());
+            listed
+        }
+        _ => chosen,
+    };
+    let frames: Vec<&FrameRef> = frames.into_iter().take(a.limit.unwrap_or(usize::MAX)).collect();
     let learned = a.learned_graphs()?;
     let mut models: BTreeMap<u32, PartModel> = BTreeMap::new();
     let mut results = Vec::new();
     let (mut total_s, mut instances) = (0.0, 0usize);
     for (n, f) in frames.iter().enumerate() {
-        // The objects to look for: those of the scene (BOP's target list).
-        let mut obj_ids: Vec<u32> = f.gt.iter().map(|g| g.obj_id).collect();
-        obj_ids.sort_unstable();
-        obj_ids.dedup();
+        let obj_ids = targets.of(f);
         for &id in &obj_ids {
             if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(id) {
                 slot.insert(part_from_mesh(&model_path(root, id), &params, learned.as_ref())?);

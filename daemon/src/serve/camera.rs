@@ -54,7 +54,9 @@ pub struct ReplayCamera {
 
 impl ReplayCamera {
     pub fn open(root: &Path, split: &str, looped: bool) -> Result<Self> {
-        let ds = Dataset::open(root, split).with_context(|| format!("replay camera: dataset {}", root.display()))?;
+        // Frames only: a recording of one's own has no ground truth.
+        let ds = Dataset::open_recording(root, split)
+            .with_context(|| format!("replay camera: dataset {}", root.display()))?;
         if ds.frames().is_empty() {
             bail!("replay camera: {} has no frames in split {split}", root.display());
         }
