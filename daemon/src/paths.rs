@@ -55,7 +55,41 @@ pub fn shared_parts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(parts)
 }
 
+/// Where `zerobp demo` writes without `--out`: `target/demo` of the
+/// checkout `cwd` is in (the nearest ancestor holding the workspace's
+/// `Cargo.toml` and `daemon/`), else `zerobp-demo` in the temp directory —
+/// never the current directory itself.
+pub fn default_demo_out(cwd: &std::path::Path) -> PathBuf {
+    cwd.ancestors()
+        .find(|d| d.join("Cargo.toml").is_file() && d.join("daemon/Cargo.toml").is_file())
+        .map(|root| root.join("target/demo"))
+        .unwrap_or_else(|| std::env::temp_dir().join("zerobp-demo"))
+}
+
 /// Worker threads for registrations: one per core, at most 8.
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get()).min(8)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_demo_writes_under_target_in_a_checkout_else_in_the_temp_dir() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let root = dir.path().join("checkout");
+        let deep = root.join("docs/sub");
+        std::fs::create_dir_all(&deep).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::create_dir_all(root.join("daemon")).unwrap_or_else(|e| panic!("{e}"));
+        // Not yet a checkout: the temp directory, never the current one.
+        let out = default_demo_out(&deep);
+        assert!(out.ends_with("zerobp-demo") && !out.starts_with(&root), "{}", out.display());
+        std::fs::write(root.join("Cargo.toml"), "[workspace]\n").unwrap_or_else(|e| panic!("{e}"));
+        std::fs::write(root.join("daemon/Cargo.toml"), "[package]\n").unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(default_demo_out(&deep), root.join("target/demo"));
+        assert_eq!(default_demo_out(&root), root.join("target/demo"));
+        // A crate's own folder inside the checkout is still the checkout's.
+        assert_eq!(default_demo_out(&root.join("daemon")), root.join("target/demo"));
+    }
 }

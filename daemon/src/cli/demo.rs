@@ -39,9 +39,11 @@ pub struct DemoArgs {
     /// Detect the bin in each frame instead of using its calibrated pose.
     #[arg(long)]
     detect_bin: bool,
-    /// Output folder: the model store and one overlay PNG per cycle.
-    #[arg(long, default_value = "zerobp-demo")]
-    out: PathBuf,
+    /// Output folder: the model store and one overlay PNG per cycle
+    /// (default: target/demo in a checkout, else zerobp-demo in the temp
+    /// directory).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// A closed-loop cell instead of the PLC loop: the simulator judges each
     /// pick against the true parts, a good pick removes its part and the
     /// rest settle before the next capture (see `--bins`, `--max-triggers`,
@@ -91,7 +93,15 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         .and_then(|(l, h)| Some((l.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
         .filter(|(l, h)| *l >= 1 && l <= h && *h <= 60)
         .with_context(|| format!("--count {}: expected MIN..MAX with 1 ≤ MIN ≤ MAX ≤ 60", a.count))?;
-    let store = ModelStore::open(a.out.join("store"))?;
+    let out = match &a.out {
+        Some(d) => d.clone(),
+        None => {
+            let cwd = std::env::current_dir().context("the current directory")?;
+            crate::paths::default_demo_out(&cwd)
+        }
+    };
+    eprintln!("writing the model store and overlays to {} (--out DIR to choose)", out.display());
+    let store = ModelStore::open(out.join("store"))?;
     let prepared = store.prepare(&part, None, Units::Millimetres, &PrepareParams::default())?;
     let name = prepared.model.header.name.clone();
     let mesh = prepared.model.body.mesh()?;
@@ -130,7 +140,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     eprintln!("camera: {}", crate::serve::camera::Camera::describe(&camera));
     let mut est = PacEstimator::new(store, BTreeMap::from([(1, name.clone())]), BaseFrame::Bin);
     est.calibrated_bin = !a.detect_bin;
-    est.overlay_dir = Some(a.out.join("overlays"));
+    est.overlay_dir = Some(out.join("overlays"));
     // Loaded before the first trigger, as the daemon does before READY.
     crate::serve::worker::Estimator::preload(&mut est, 1)?;
     let (daemon_end, plc_end) = tokio::io::duplex(4096);
@@ -205,7 +215,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         counters.faults,
         sum.timeouts,
         median,
-        a.out.join("overlays").display()
+        out.join("overlays").display()
     );
     anyhow::ensure!(sum.results == sum.sent, "{} trigger(s) got no result", sum.sent - sum.results);
     Ok(())
