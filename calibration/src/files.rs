@@ -165,6 +165,11 @@ fn list(v: &[f64]) -> String {
     format!("[{}]", items.join(", "))
 }
 
+/// A float as TOML writes it (`inf` where infinite).
+fn toml_float(v: f64) -> String {
+    if v.is_finite() { format!("{v:.6}") } else { "inf".into() }
+}
+
 /// The calibrated transform as TOML: `mode`, `transform` (its name), a
 /// table of that name with `translation_mm`, `quaternion_wxyz` and
 /// `rotation_row_major`, and a `[residuals]` table for the record.
@@ -192,6 +197,10 @@ pub fn hand_eye_toml(solution: &HandEyeSolution) -> String {
     let _ = writeln!(s, "rms_translation_mm = {:.6}", r.rms_translation_mm);
     let _ = writeln!(s, "max_rotation_deg = {:.6}", max(&|p| p.rotation_deg));
     let _ = writeln!(s, "max_translation_mm = {:.6}", max(&|p| p.translation_mm));
+    // How well the motions pin the result down (1σ); infinite: not at all.
+    let e = &solution.expected;
+    let _ = writeln!(s, "expected_translation_mm = {}", toml_float(e.translation_mm));
+    let _ = writeln!(s, "expected_rotation_deg = {}", toml_float(e.rotation_deg));
     let warnings: Vec<String> = solution.warnings.iter().map(|w| format!("{:?}", w.to_string())).collect();
     let _ = writeln!(s, "warnings = [{}]", warnings.join(", "));
     s

@@ -30,8 +30,16 @@
 //! Degeneracy is a property of the robot's motions, not of the numbers: with
 //! all relative rotations about (nearly) one axis, the translation along that
 //! axis is unobservable and the rotation about it is noise-driven. Fully
-//! parallel axes or no rotation at all are an [`HandEyeError::Degenerate`];
-//! merely weak ones yield a named [`DegeneracyWarning`] in the report.
+//! parallel axes or no rotation at all are an [`HandEyeError::Degenerate`].
+//! Weakness short of that is judged by how well the motions pin the
+//! solution down, not by the widest angle between two motions (a set turned
+//! ±120° about one axis and tilted ±3° has wide angles between its small
+//! motions yet leaves the translation along that axis loose): the
+//! refinement's Jacobian at the solution gives the covariance
+//! `s² (JᵀJ)⁻¹` of the solved transform, `s²` the residual variance per
+//! degree of freedom, and its square roots are the **expected error** in
+//! millimetres and degrees ([`ExpectedError`]). Above a threshold it is a
+//! [`DegeneracyWarning::LooseSolution`] naming the loosest direction.
 
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -69,6 +77,15 @@ impl HandEyeMode {
         }
     }
 
+    /// The frame the solved transform maps into (`base` of
+    /// `base_from_camera`, `flange` of `flange_from_camera`).
+    pub fn left_frame(self) -> &'static str {
+        match self {
+            HandEyeMode::EyeToHand => "base",
+            HandEyeMode::EyeInHand => "flange",
+        }
+    }
+
     /// Name of the nuisance transform solved alongside.
     pub fn nuisance_name(self) -> &'static str {
         match self {
@@ -103,6 +120,11 @@ pub struct HandEyeParams {
     pub weak_axis_spread_rad: f64,
     /// A warning is given when the largest relative rotation is below this.
     pub weak_motion_rad: f64,
+    /// A warning is given when the expected translation error (1σ, from
+    /// the residuals and the motions) exceeds this (metres)…
+    pub warn_expected_translation_m: f64,
+    /// …or the expected rotation error exceeds this (radians).
+    pub warn_expected_rotation_rad: f64,
     /// Levenberg–Marquardt iterations at most.
     pub max_iterations: usize,
 }
@@ -116,6 +138,8 @@ impl Default for HandEyeParams {
             degenerate_axis_spread_rad: 2.0_f64.to_radians(),
             weak_axis_spread_rad: 20.0_f64.to_radians(),
             weak_motion_rad: 10.0_f64.to_radians(),
+            warn_expected_translation_m: 0.3e-3,
+            warn_expected_rotation_rad: 0.05_f64.to_radians(),
             max_iterations: 50,
         }
     }
@@ -150,6 +174,33 @@ pub enum DegeneracyWarning {
         "the largest relative rotation is {max_rotation_deg:.2}° (rotate the flange by tens of degrees between stations)"
     )]
     SmallRotations { max_rotation_deg: f64 },
+    /// The motions and residuals leave the solution loose: its expected
+    /// error (1σ) is above [`HandEyeParams::warn_expected_translation_m`]
+    /// or [`HandEyeParams::warn_expected_rotation_rad`].
+    #[error(
+        "expected error of the result {translation_mm:.2} mm / {rotation_deg:.3}° (1σ from the residuals), \
+         loosest along [{:.2}, {:.2}, {:.2}] of the {} frame (rotate the flange about more different \
+         axes, by tens of degrees; with large residuals check the recordings too)",
+        .direction[0], .direction[1], .direction[2], .mode.left_frame()
+    )]
+    LooseSolution { translation_mm: f64, rotation_deg: f64, direction: [f64; 3], mode: HandEyeMode },
+}
+
+/// How well the recorded motions and their residuals determine the solved
+/// transform: its expected error (1σ) from the covariance `s² (JᵀJ)⁻¹` of
+/// the refinement at the solution.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExpectedError {
+    /// Expected length of the translation error, millimetres.
+    pub translation_mm: f64,
+    /// Expected angle of the rotation error, degrees.
+    pub rotation_deg: f64,
+    /// Unit direction (in the solved transform's left frame: base for
+    /// eye-to-hand, flange for eye-in-hand) along which the translation is
+    /// least determined.
+    pub loosest_direction: [f64; 3],
+    /// Expected translation error along that direction alone, millimetres.
+    pub loosest_mm: f64,
 }
 
 /// The loop residual of one pose pair under the solution.
@@ -186,6 +237,8 @@ pub struct HandEyeSolution {
     pub axis_spread_deg: f64,
     /// Largest relative rotation, degrees.
     pub max_rotation_deg: f64,
+    /// How well the motions pin the solution down.
+    pub expected: ExpectedError,
 }
 
 /// Minimum number of pose pairs.
@@ -240,6 +293,17 @@ pub fn calibrate_hand_eye(
     let closed_form = residual_report(&loops, &x0, &y0);
     let (x, y, iterations) = refine(&loops, x0, y0, params);
     let residuals = residual_report(&loops, &x, &y);
+    let expected = expected_error(&loops, &x, &y, params);
+    if expected.translation_mm * 1e-3 > params.warn_expected_translation_m
+        || expected.rotation_deg.to_radians() > params.warn_expected_rotation_rad
+    {
+        warnings.push(DegeneracyWarning::LooseSolution {
+            translation_mm: expected.translation_mm,
+            rotation_deg: expected.rotation_deg,
+            direction: expected.loosest_direction,
+            mode,
+        });
+    }
     Ok(HandEyeSolution {
         mode,
         solved: x,
@@ -250,7 +314,51 @@ pub fn calibrate_hand_eye(
         warnings,
         axis_spread_deg: spread.to_degrees(),
         max_rotation_deg: max_rotation.to_degrees(),
+        expected,
     })
+}
+
+/// The expected error of `x` (see [`ExpectedError`]): the 12×12 covariance
+/// `s² (JᵀJ)⁻¹` of the loop residuals' parameters at the solution, with
+/// `s²` the weighted residual variance per degree of freedom; `x`'s block
+/// gives the rotation (first three, radians) and the translation (next
+/// three: the right perturbation `x · d` moves the translation by `R_x v`).
+/// A singular `JᵀJ` (a direction no motion constrains) is an infinite error.
+fn expected_error(loops: &[(Rigid3, Rigid3)], x: &Rigid3, y: &Rigid3, params: &HandEyeParams) -> ExpectedError {
+    let r = residual_vector(loops, x, y, params);
+    let jac = jacobian(loops, x, y, params);
+    let jtj: SMatrix<f64, 12, 12> = SMatrix::from_iterator((jac.transpose() * &jac).iter().copied());
+    let dof = (r.len() as f64 - 12.0).max(1.0);
+    let s2 = r.norm_squared() / dof;
+    let loose = ExpectedError {
+        translation_mm: f64::INFINITY,
+        rotation_deg: f64::INFINITY,
+        loosest_direction: [0.0, 0.0, 1.0],
+        loosest_mm: f64::INFINITY,
+    };
+    // Scale the columns to unit norm before inverting, so metres and
+    // radians do not spoil the conditioning.
+    let scale: SVector<f64, 12> = SVector::from_iterator((0..12).map(|i| jtj[(i, i)].sqrt().max(1e-300)));
+    let d = SMatrix::<f64, 12, 12>::from_diagonal(&scale.map(|v| 1.0 / v));
+    let Some(inv) = (d * jtj * d).try_inverse() else { return loose };
+    let cov = d * inv * d * s2;
+    let rot: Matrix3<f64> = cov.fixed_view::<3, 3>(0, 0).into_owned();
+    let rx = x.rotation.to_rotation_matrix().into_inner();
+    let trans: Matrix3<f64> = rx * cov.fixed_view::<3, 3>(3, 3).into_owned() * rx.transpose();
+    if !(rot.trace().is_finite() && trans.trace().is_finite()) {
+        return loose;
+    }
+    let eig = trans.symmetric_eigen();
+    let k = eig.eigenvalues.imax();
+    let dir = eig.eigenvectors.column(k);
+    // The sign of an eigenvector is arbitrary: make its largest component positive.
+    let sign = if dir[dir.iamax()] < 0.0 { -1.0 } else { 1.0 };
+    ExpectedError {
+        translation_mm: trans.trace().max(0.0).sqrt() * MM_PER_M,
+        rotation_deg: rot.trace().max(0.0).sqrt().to_degrees(),
+        loosest_direction: [sign * dir[0], sign * dir[1], sign * dir[2]],
+        loosest_mm: eig.eigenvalues[k].max(0.0).sqrt() * MM_PER_M,
+    }
 }
 
 fn is_finite(t: &Rigid3) -> bool {
@@ -382,6 +490,22 @@ fn apply(x: &Rigid3, y: &Rigid3, delta: &SVector<f64, 12>) -> (Rigid3, Rigid3) {
     (perturb(x, &delta.as_slice()[0..6]), perturb(y, &delta.as_slice()[6..12]))
 }
 
+/// Central-difference Jacobian of [`residual_vector`] in the 12 twist
+/// parameters of `(x, y)`.
+fn jacobian(loops: &[(Rigid3, Rigid3)], x: &Rigid3, y: &Rigid3, params: &HandEyeParams) -> DMatrix<f64> {
+    const H: f64 = 1e-7;
+    let mut jac = DMatrix::<f64>::zeros(6 * loops.len(), 12);
+    for c in 0..12 {
+        let mut d = SVector::<f64, 12>::zeros();
+        d[c] = H;
+        let (xp, yp) = apply(x, y, &d);
+        let (xm, ym) = apply(x, y, &(-d));
+        let col = (residual_vector(loops, &xp, &yp, params) - residual_vector(loops, &xm, &ym, params)) / (2.0 * H);
+        jac.set_column(c, &col);
+    }
+    jac
+}
+
 /// Levenberg–Marquardt on the absolute loops with a central-difference
 /// Jacobian (12 parameters, a few hundred residuals: cheap and free of
 /// hand-derived Jacobian bugs). Only cost-decreasing steps are taken.
@@ -391,18 +515,9 @@ fn refine(loops: &[(Rigid3, Rigid3)], x0: Rigid3, y0: Rigid3, params: &HandEyePa
     let mut cost = r.norm_squared();
     let mut lambda = 1e-3;
     let mut iterations = 0;
-    const H: f64 = 1e-7;
     for _ in 0..params.max_iterations {
         iterations += 1;
-        let mut jac = DMatrix::<f64>::zeros(r.len(), 12);
-        for c in 0..12 {
-            let mut d = SVector::<f64, 12>::zeros();
-            d[c] = H;
-            let (xp, yp) = apply(&x, &y, &d);
-            let (xm, ym) = apply(&x, &y, &(-d));
-            let col = (residual_vector(loops, &xp, &yp, params) - residual_vector(loops, &xm, &ym, params)) / (2.0 * H);
-            jac.set_column(c, &col);
-        }
+        let jac = jacobian(loops, &x, &y, params);
         let jtj: SMatrix<f64, 12, 12> = SMatrix::from_iterator((jac.transpose() * &jac).iter().copied());
         let jtr: SVector<f64, 12> = SVector::from_iterator((jac.transpose() * &r).iter().copied());
         let mut improved = false;
@@ -460,11 +575,16 @@ mod tests {
     /// Stations of a realistic calibration: the flange tilted up to ±`tilt`
     /// about x and y and turned about z, over a 30 cm cube.
     fn stations(rng: &mut SplitMix64, n: usize, tilt: f64) -> Vec<Rigid3> {
+        turned_stations(rng, n, tilt, std::f64::consts::FRAC_PI_2)
+    }
+
+    /// As [`stations`], turned up to ±`turn` about z.
+    fn turned_stations(rng: &mut SplitMix64, n: usize, tilt: f64, turn: f64) -> Vec<Rigid3> {
         (0..n)
             .map(|_| {
                 let u = |rng: &mut SplitMix64| 2.0 * rng.next_f64() - 1.0;
                 rigid(
-                    [tilt * u(rng), tilt * u(rng), std::f64::consts::PI * u(rng) * 0.5],
+                    [tilt * u(rng), tilt * u(rng), turn * u(rng)],
                     [0.5 + 0.15 * u(rng), 0.15 * u(rng), 0.4 + 0.15 * u(rng)],
                 )
             })
@@ -609,6 +729,53 @@ mod tests {
             s.warnings,
             s.max_rotation_deg
         );
+    }
+
+    #[test]
+    fn a_wide_turn_about_one_axis_with_little_tilt_warns_with_its_expected_error() {
+        // ±120° about z but only ±3° of tilt: the widest angle between two
+        // motions is large (small motions have tilted axes), yet the
+        // translation along z is loose. The expected error says so, and
+        // is the error one gets, give or take the luck of the noise.
+        let (x, y) = eye_to_hand_setup();
+        let loose =
+            |s: &HandEyeSolution| s.warnings.iter().any(|w| matches!(w, DegeneracyWarning::LooseSolution { .. }));
+        let (mut real, mut predicted) = ([0.0; 2], [0.0; 2]);
+        let seeds = 0..8u64;
+        let n = seeds.clone().count() as f64;
+        for seed in seeds {
+            let mut rng = SplitMix64::new(seed);
+            let noisy = |rng: &mut SplitMix64, flanges: &[Rigid3]| {
+                synthetic(HandEyeMode::EyeToHand, &x, &y, flanges, rng, 1e-4, 0.02_f64.to_radians())
+            };
+            let flanges = stations(&mut rng, 15, 0.5);
+            let spread = noisy(&mut rng, &flanges);
+            let s = calibrate_hand_eye(&spread, HandEyeMode::EyeToHand, &HandEyeParams::default()).expect("solves");
+            assert!(!loose(&s) && s.expected.translation_mm < 0.2, "seed {seed}: {:?}", s.expected);
+
+            let flanges = turned_stations(&mut rng, 15, 3f64.to_radians(), 120f64.to_radians());
+            let narrow = noisy(&mut rng, &flanges);
+            let s = calibrate_hand_eye(&narrow, HandEyeMode::EyeToHand, &HandEyeParams::default()).expect("solves");
+            assert!(loose(&s), "seed {seed}: {:?} {:?} (spread {:.1}°)", s.warnings, s.expected, s.axis_spread_deg);
+            assert!(s.axis_spread_deg > 20.0, "the widest angle alone does not see it: {:.1}°", s.axis_spread_deg);
+            // The loosest direction is the turn's axis, z of the base.
+            assert!(s.expected.loosest_direction[2].abs() > 0.9, "{:?}", s.expected);
+            let (dt, dr) = (translation_error(&s.solved, &x) * 1e3, rotation_error(&s.solved, &x).to_degrees());
+            real[0] += dt * dt / n;
+            real[1] += dr * dr / n;
+            predicted[0] += s.expected.translation_mm.powi(2) / n;
+            predicted[1] += s.expected.rotation_deg.powi(2) / n;
+            let text = s.warnings.iter().map(|w| w.to_string()).collect::<Vec<_>>().join("; ");
+            assert!(text.contains("mm /") && text.contains("base frame"), "{text}");
+        }
+        let (real, predicted) = (real.map(f64::sqrt), predicted.map(f64::sqrt));
+        for k in 0..2 {
+            let ratio = predicted[k] / real[k];
+            assert!((1.0 / 3.0..=3.0).contains(&ratio), "RMS real {real:?} vs expected {predicted:?} (mm, °)");
+        }
+        // Measured: RMS real 0.77 mm / 0.013°, expected 0.60 mm / 0.013°;
+        // the well-spread sets 0.10–0.13 mm.
+        assert!(predicted[0] > 0.4, "a loose set: {predicted:?}");
     }
 
     #[test]

@@ -60,9 +60,11 @@ fn hand_eye_writes_base_from_camera_within_half_a_millimetre() {
     assert!(o.status.success(), "{stdout}{stderr}");
     assert!(stdout.contains("EyeToHand: base_from_camera (15 pairs)"), "{stdout}");
     assert!(stdout.contains("residuals    RMS"), "{stdout}");
+    assert!(stdout.contains("expected     error") && !stdout.contains("warning "), "{stdout}");
 
     let toml = std::fs::read_to_string(&out).expect("output written");
     assert!(toml.contains("[base_from_camera]") && toml.contains("quaternion_wxyz"), "{toml}");
+    assert!(toml.contains("expected_translation_mm = ") && toml.contains("warnings = []"), "{toml}");
     let (mode, solved) = parse_hand_eye_toml(&toml).expect("the output reads back");
     assert_eq!(mode, HandEyeMode::EyeToHand);
     let (dr, dt) =

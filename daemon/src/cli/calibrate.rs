@@ -107,6 +107,22 @@ fn hand_eye(a: &HandEyeArgs) -> Result<()> {
     println!("translation  [{:.3}, {:.3}, {:.3}] mm", t.x, t.y, t.z);
     println!("quaternion   [{:.6}, {:.6}, {:.6}, {:.6}] (w, x, y, z)", q.w, q.i, q.j, q.k);
     println!("motions      axis spread {:.1}°, largest rotation {:.1}°", s.axis_spread_deg, s.max_rotation_deg);
+    let e = &s.expected;
+    let d = e.loosest_direction;
+    println!(
+        "expected     error {:.3} mm / {:.4}° (1σ from the residuals and motions); loosest {:.3} mm along \
+         [{:.2}, {:.2}, {:.2}] of the {} frame",
+        e.translation_mm,
+        e.rotation_deg,
+        e.loosest_mm,
+        d[0],
+        d[1],
+        d[2],
+        mode.left_frame()
+    );
+    for w in &s.warnings {
+        println!("warning      {w}");
+    }
     println!(
         "residuals    RMS {:.4}° {:.4} mm (closed form {:.4}° {:.4} mm, {} refinement iterations)",
         s.residuals.rms_rotation_deg,
