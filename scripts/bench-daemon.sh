@@ -42,6 +42,8 @@ max_instances = 8
 dir = "$work/store"
 [parts]
 1 = "gear"
+[robot]
+frame = "bin"
 [bin]
 calibrated = true
 TOML

@@ -207,7 +207,7 @@ fn sim_camera_trigger_gets_a_pose_with_its_seq() {
         format!(
             "[camera]\nsource = \"sim\"\npart = \"gear\"\ncount = [5, 8]\nscale = 0.5\n\n[link]\ndevice = \"{}\"\n\n\
              [cycle]\nbudget_ms = 30000\ncapture_ms = 15000\nestimate_ms = 25000\nreply_ms = 500\nmax_instances = 6\n\n\
-             [store]\ndir = \"{}\"\n\n[parts]\n7 = \"gear\"\n\n[bin]\ncalibrated = true\n",
+             [store]\ndir = \"{}\"\n\n[parts]\n7 = \"gear\"\n\n[robot]\nframe = \"bin\"\n\n[bin]\ncalibrated = true\n",
             pty.daemon.display(),
             store.display()
         ),
@@ -243,6 +243,25 @@ fn sim_camera_trigger_gets_a_pose_with_its_seq() {
     assert_eq!(unknown[0]["status"], "NoPick(UnknownPart)", "{unknown:?}");
     assert!(unknown[0]["grasp"].is_null());
     assert!(d.stop().success(), "clean exit on SIGTERM:\n{}", d.log());
+    assert!(d.log().contains("poses in the bin frame"), "said at startup:\n{}", d.log());
+
+    // The same sim cell without robot.frame = "bin" and without a hand-eye
+    // file: no pose in an unstated frame, Fault(Config) as documented.
+    drop(pty);
+    let pty = PtyPair::start(dir.path());
+    let text = std::fs::read_to_string(&cfg).expect("config");
+    let unstated = text.replace("[robot]\nframe = \"bin\"\n\n", "");
+    assert_ne!(unstated, text);
+    std::fs::write(&cfg, unstated).expect("config");
+    let mut d = Daemon::start(&cfg, &[]);
+    d.wait_log("link up", 1, Duration::from_secs(60));
+    let (lines, _) = plc(&pty.plc, &["--part", "7", "--count", "1", "--first-seq", "60", "--timeout-ms", "60000"]);
+    assert_eq!(lines[0]["code"], 203, "Fault(Config): {lines:?}\n{}", d.log());
+    assert!(lines[0]["grasp"].is_null(), "{lines:?}");
+    let fault = lines[0]["fault_text"].as_str().unwrap_or("");
+    assert!(fault.contains("robot.base_from_camera") && fault.contains("robot.frame"), "{fault}");
+    assert!(d.stop().success(), "clean exit on SIGTERM:\n{}", d.log());
+    assert!(d.log().contains("no hand-eye calibration"), "warned at startup:\n{}", d.log());
 }
 
 #[test]

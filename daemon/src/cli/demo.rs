@@ -161,6 +161,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         notifier: Box::new(crate::serve::notify::SdNotifier),
         clock: Arc::new(MonotonicClock::default()),
         watch: None,
+        // No robot: the demo says so itself (robot.frame = "bin" of a config).
+        base: BaseFrame::Bin,
     };
     let plc = SessionArgs {
         part: 1,

@@ -191,10 +191,28 @@ pub struct StoreConfig {
 #[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
-    /// Hand-eye result (`zerobp calibrate hand-eye --out`). Without it the
-    /// base frame is the bin's frame when the camera knows the bin (sim,
-    /// replay of synthetic data); an `exec` camera requires it.
+    /// Hand-eye result (`zerobp calibrate hand-eye --out`): poses go out in
+    /// the robot's base frame. Without it (and without `frame = "bin"`)
+    /// every trigger is answered `Fault(Config)`; an `exec` camera requires
+    /// it at startup.
     pub base_from_camera: Option<PathBuf>,
+    /// The frame poses go out in: `"base"` (the default: the robot's, by
+    /// the hand-eye file) or `"bin"` (sim cells only: the bin frame of a
+    /// camera that knows the bin, sim or synthetic replay; said at startup
+    /// and in STATUS).
+    #[serde(default)]
+    pub frame: PoseFrame,
+}
+
+/// The frame poses are sent in (`robot.frame`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseFrame {
+    /// The robot's base frame, from `robot.base_from_camera`.
+    #[default]
+    Base,
+    /// The bin frame (sim cells: no robot).
+    Bin,
 }
 
 #[derive(Debug, Clone, Default, Deserialize, Serialize)]
@@ -376,6 +394,12 @@ impl Config {
                     bail!("camera.command is empty: give the capture program and its arguments");
                 }
                 range("camera.timeout_ms", *timeout_ms, 10, 600_000)?;
+                if self.robot.frame == PoseFrame::Bin {
+                    bail!(
+                        "robot.frame = \"bin\" needs a camera that knows the bin (sim, or replay of a synthetic \
+                         dataset); a real camera needs robot.base_from_camera (zerobp calibrate hand-eye --out FILE)"
+                    );
+                }
                 if self.robot.base_from_camera.is_none() {
                     bail!(
                         "robot.base_from_camera is missing: a real camera needs the hand-eye calibration \
@@ -395,6 +419,13 @@ impl Config {
                 }
             }
             CameraConfig::Replay { .. } => {}
+        }
+        if self.robot.frame == PoseFrame::Bin && self.robot.base_from_camera.is_some() {
+            bail!(
+                "robot.frame = \"bin\" and robot.base_from_camera contradict each other: poses go out in the \
+                 robot's base frame (keep the hand-eye file, drop frame) or in the bin frame (a sim cell: drop \
+                 base_from_camera)"
+            );
         }
         range("estimator.ort_threads", self.estimator.ort_threads as u64, 1, 64)?;
         if !(0.0..=1.0).contains(&self.pick.min_score) {
@@ -466,6 +497,23 @@ device = "/dev/ttyUSB0"
         assert!(e.contains("robot.base_from_camera"), "{e}");
         let e = err(&GOOD.replace("device = \"/dev/ttyUSB0\"", ""));
         assert!(e.contains("link.device"), "{e}");
+    }
+
+    #[test]
+    fn the_pose_frame_is_said_explicitly_and_checked() {
+        let c = Config::parse(GOOD, "t.toml").unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!((c.robot.frame, c.robot.base_from_camera.as_ref()), (PoseFrame::Base, None));
+        let bin = format!("{GOOD}\n[robot]\nframe = \"bin\"\n");
+        let c = Config::parse(&bin, "t.toml").unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(c.robot.frame, PoseFrame::Bin);
+        let e = err(&format!("{bin}base_from_camera = \"/etc/zerobp/he.toml\"\n"));
+        assert!(e.contains("robot.frame = \"bin\" and robot.base_from_camera contradict"), "{e}");
+        let exec =
+            bin.replace("source = \"sim\"\npart = \"gear\"\ncount = [4, 8]", "source = \"exec\"\ncommand = [\"cap\"]");
+        let e = err(&exec);
+        assert!(e.contains("robot.frame = \"bin\" needs a camera that knows the bin"), "{e}");
+        let e = err(&bin.replace("\"bin\"", "\"world\""));
+        assert!(e.contains("world") && e.contains("`bin`"), "{e}");
     }
 
     #[test]

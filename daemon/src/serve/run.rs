@@ -17,7 +17,7 @@ use tokio::sync::mpsc;
 use zerobp_cad::store::ModelStore;
 
 use crate::serve::camera::{Camera, ExecCamera, ReplayCamera, SimCamera};
-use crate::serve::config::{CameraConfig, Config, Transport};
+use crate::serve::config::{CameraConfig, Config, PoseFrame, Transport};
 use crate::serve::cycle::{Action, Clock, Controller, Event, Input, MonotonicClock, Timing};
 use crate::serve::link::{LinkEvent, Opener, Outgoing, run_link};
 use crate::serve::notify::{Notifier, SdNotifier};
@@ -46,6 +46,9 @@ pub struct Parts {
     /// The store's manifest: when it changes (a field install) or on
     /// SIGHUP, the installed parts are re-read without a restart.
     pub watch: Option<PathBuf>,
+    /// Where the poses go (the estimator's own copy decides; this one is
+    /// said at startup and in STATUS).
+    pub base: BaseFrame,
 }
 
 impl std::fmt::Debug for Parts {
@@ -90,9 +93,11 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
             Box::new(ExecCamera::new(command.clone(), *timeout_ms, work))
         }
     };
-    let base = match &cfg.robot.base_from_camera {
-        Some(p) => BaseFrame::Calibrated(read_base_from_camera(p)?),
-        None => BaseFrame::Bin,
+    // Validated: a hand-eye file and frame = "bin" never come together.
+    let base = match (&cfg.robot.base_from_camera, cfg.robot.frame) {
+        (Some(p), _) => BaseFrame::Calibrated(read_base_from_camera(p)?),
+        (None, PoseFrame::Bin) => BaseFrame::Bin,
+        (None, PoseFrame::Base) => BaseFrame::Missing,
     };
     let manifest = store.dir().join(zerobp_cad::install::MANIFEST);
     let mut est = PacEstimator::new(store, ids.clone(), base);
@@ -160,6 +165,7 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
         notifier: Box::new(SdNotifier),
         clock: Arc::new(MonotonicClock::default()),
         watch: Some(manifest),
+        base,
     })
 }
 
@@ -199,7 +205,22 @@ pub async fn serve(
     shutdown: impl Future<Output = ()>,
     mut on_event: impl FnMut(&Event),
 ) -> Result<crate::serve::cycle::Counters> {
-    let Parts { timing, reopen, part_ids, camera, estimator, opener, notifier, clock, watch } = parts;
+    let Parts { timing, reopen, part_ids, camera, estimator, opener, notifier, clock, watch, base } = parts;
+    // Said once at startup, and in every STATUS unless it is the robot's frame.
+    let frame_note = match base {
+        BaseFrame::Calibrated(_) => {
+            tracing::info!("{}", base.describe());
+            None
+        }
+        BaseFrame::Bin => {
+            tracing::info!("{}", base.describe());
+            Some(base.describe())
+        }
+        BaseFrame::Missing => {
+            tracing::warn!("{}", base.describe());
+            Some(base.describe())
+        }
+    };
     let stamp = |p: &PathBuf| std::fs::metadata(p).ok().map(|m| (m.modified().ok(), m.len()));
     let mut watched = watch.as_ref().map(stamp);
     let mut watch_tick = tokio::time::interval(Duration::from_secs(1));
@@ -226,7 +247,7 @@ pub async fn serve(
     let mut link_up = false;
     let mut dropped_frames = 0u64;
     notifier.ready();
-    notifier.status("ready: waiting for the PLC");
+    notifier.status(&format!("ready: waiting for the PLC{}", frame_note.map(|n| format!("; {n}")).unwrap_or_default()));
     tracing::info!("ready");
     tokio::pin!(shutdown);
     loop {
@@ -299,7 +320,12 @@ pub async fn serve(
                             last_cycle = Some(cycle_times(cycle_ms, capture_ms));
                         }
                         if let Event::CycleDone { .. } | Event::LinkLost { .. } | Event::LinkRestored = ev {
-                            notifier.status(&status_line(ctl.link_lost(), &ctl.counters, last_cycle.as_deref()));
+                            notifier.status(&status_line(
+                                ctl.link_lost(),
+                                &ctl.counters,
+                                last_cycle.as_deref(),
+                                frame_note,
+                            ));
                         }
                         on_event(&ev);
                     }
@@ -329,17 +355,23 @@ pub async fn serve(
 }
 
 /// The STATUS line after a cycle or a change of the link: the link first
-/// ("link lost" as docs/protocol.md says), then the counts and the last
-/// cycle's times.
-fn status_line(link_lost: bool, c: &crate::serve::cycle::Counters, last_cycle: Option<&str>) -> String {
+/// ("link lost" as docs/protocol.md says), then the counts, the last
+/// cycle's times, and where the poses go unless it is the robot's frame.
+fn status_line(
+    link_lost: bool,
+    c: &crate::serve::cycle::Counters,
+    last_cycle: Option<&str>,
+    frame_note: Option<&str>,
+) -> String {
     let link = if link_lost { "link lost (PLC silent)" } else { "link ok" };
     format!(
-        "{link}; cycles {} (ok {}, no-pick {}, fault {}){}",
+        "{link}; cycles {} (ok {}, no-pick {}, fault {}){}{}",
         c.ok + c.no_pick + c.faults,
         c.ok,
         c.no_pick,
         c.faults,
-        last_cycle.map(|t| format!("; last cycle {t}")).unwrap_or_default()
+        last_cycle.map(|t| format!("; last cycle {t}")).unwrap_or_default(),
+        frame_note.map(|n| format!("; {n}")).unwrap_or_default()
     )
 }
 
@@ -392,11 +424,14 @@ mod tests {
     #[test]
     fn status_says_link_lost_as_the_protocol_document_does() {
         let c = crate::serve::cycle::Counters { ok: 2, faults: 1, ..Default::default() };
-        let lost = status_line(true, &c, Some("900 ms (capture 100 ms, vision 800 ms)"));
+        let lost = status_line(true, &c, Some("900 ms (capture 100 ms, vision 800 ms)"), None);
         assert!(lost.starts_with("link lost"), "{lost}");
         assert!(lost.contains("cycles 3 (ok 2, no-pick 0, fault 1); last cycle 900 ms"), "{lost}");
-        let ok = status_line(false, &c, None);
+        let ok = status_line(false, &c, None, None);
         assert!(ok.starts_with("link ok") && !ok.contains("lost"), "{ok}");
+        // A sim cell says its poses are in the bin frame.
+        let sim = status_line(false, &c, None, Some(BaseFrame::Bin.describe()));
+        assert!(sim.ends_with("; poses in the bin frame (robot.frame = \"bin\", a sim cell)"), "{sim}");
     }
 
     #[test]

@@ -60,13 +60,50 @@ impl std::fmt::Debug for PreparedReload {
     }
 }
 
-/// Where the robot's base frame is.
+/// Where the poses sent go: the robot's base frame, or the bin's.
 #[derive(Debug, Clone, Copy)]
 pub enum BaseFrame {
     /// From hand-eye calibration.
     Calibrated(Rigid3),
-    /// The bin frame of sources that know it (sim, synthetic replay).
+    /// The bin frame of sources that know it (sim, synthetic replay), said
+    /// so explicitly (`robot.frame = "bin"`, the demo).
     Bin,
+    /// Neither: every cycle is a `Fault(Config)`.
+    Missing,
+}
+
+impl BaseFrame {
+    /// `base_from_camera` for a frame whose bin the camera knows (or not),
+    /// or the `Fault(Config)` text saying what to configure.
+    pub fn base_from_camera(
+        &self,
+        bin: Option<&zerobp_core::frame::bin::BinBox>,
+        frame: &str,
+    ) -> Result<Rigid3, String> {
+        // The texts go on the wire too (at most 100 bytes there).
+        match (self, bin) {
+            (BaseFrame::Calibrated(t), _) => Ok(*t),
+            (BaseFrame::Bin, Some(b)) => Ok(b.camera_from_bin.inverse()),
+            (BaseFrame::Bin, None) => {
+                Err(format!("robot.frame = \"bin\" but {frame} has no known bin: set robot.base_from_camera"))
+            }
+            (BaseFrame::Missing, _) => {
+                Err("no hand-eye calibration: set robot.base_from_camera, or robot.frame = \"bin\" (sim cell)".into())
+            }
+        }
+    }
+
+    /// For the startup log and STATUS: where the poses go.
+    pub fn describe(&self) -> &'static str {
+        match self {
+            BaseFrame::Calibrated(_) => "poses in the robot base frame",
+            BaseFrame::Bin => "poses in the bin frame (robot.frame = \"bin\", a sim cell)",
+            BaseFrame::Missing => {
+                "no hand-eye calibration: every trigger answers Fault(Config) (set robot.base_from_camera from \
+                 zerobp calibrate hand-eye --out FILE, or robot.frame = \"bin\" for a sim cell)"
+            }
+        }
+    }
 }
 
 /// How grasps are chosen (from `[pick]`): the gripper, and the pipeline's
@@ -326,15 +363,9 @@ impl Estimator for PacEstimator {
             Ok(m) => m,
             Err(e) => return Outcome::Fault { code: FaultCode::Model, text: format!("{e:#}") },
         };
-        let base_from_camera = match (self.base, &capture.bin) {
-            (BaseFrame::Calibrated(t), _) => t,
-            (BaseFrame::Bin, Some(b)) => b.camera_from_bin.inverse(),
-            (BaseFrame::Bin, None) => {
-                return Outcome::Fault {
-                    code: FaultCode::Config,
-                    text: "no robot.base_from_camera and the camera does not know the bin: calibrate hand-eye".into(),
-                };
-            }
+        let base_from_camera = match self.base.base_from_camera(capture.bin.as_ref(), &capture.name) {
+            Ok(t) => t,
+            Err(text) => return Outcome::Fault { code: FaultCode::Config, text },
         };
         let prior = match (&capture.bin, self.calibrated_bin) {
             (Some(b), true) => BinPrior::Calibrated(*b),
@@ -541,6 +572,32 @@ mod tests {
             ),
             "the end is reported, without a pose: {reports:?}"
         );
+    }
+
+    #[test]
+    fn without_a_hand_eye_file_poses_go_out_only_when_the_bin_frame_is_said() {
+        use zerobp_core::frame::bin::BinBox;
+        let camera_from_bin = Rigid3::from_parts(
+            Translation3::new(0.1, -0.05, 1.0),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let bin = BinBox { camera_from_bin, inner_m: [0.4, 0.3, 0.2] };
+        // Neither a hand-eye file nor robot.frame = "bin": Fault(Config), bin or no bin.
+        for known in [Some(&bin), None] {
+            let e = BaseFrame::Missing.base_from_camera(known, "f").expect_err("no frame");
+            assert!(e.contains("robot.base_from_camera") && e.contains("robot.frame = \"bin\""), "{e}");
+            assert!(e.len() <= 100, "fits the wire's fault text: {e}");
+        }
+        // Said explicitly: the bin frame, where the camera knows the bin.
+        let t = BaseFrame::Bin.base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        let p_in_bin = t * (camera_from_bin * nalgebra::Point3::new(0.01, 0.02, 0.03));
+        assert!((p_in_bin - nalgebra::Point3::new(0.01, 0.02, 0.03)).norm() < 1e-12);
+        let e = BaseFrame::Bin.base_from_camera(None, "scene000001_im000002").expect_err("no bin");
+        assert!(e.contains("scene000001_im000002") && e.len() <= 100, "{e}");
+        // A hand-eye file wins over any bin.
+        let he = Rigid3::from_parts(Translation3::new(0.5, 0.0, 1.2), nalgebra::UnitQuaternion::identity());
+        let t = BaseFrame::Calibrated(he).base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        assert!((t.translation.vector - he.translation.vector).norm() < 1e-12);
     }
 
     #[test]
