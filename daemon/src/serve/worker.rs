@@ -60,13 +60,50 @@ impl std::fmt::Debug for PreparedReload {
     }
 }
 
-/// Where the robot's base frame is.
+/// Where the poses sent go: the robot's base frame, or the bin's.
 #[derive(Debug, Clone, Copy)]
 pub enum BaseFrame {
     /// From hand-eye calibration.
     Calibrated(Rigid3),
-    /// The bin frame of sources that know it (sim, synthetic replay).
+    /// The bin frame of sources that know it (sim, synthetic replay), said
+    /// so explicitly (`robot.frame = "bin"`, the demo).
     Bin,
+    /// Neither: every cycle is a `Fault(Config)`.
+    Missing,
+}
+
+impl BaseFrame {
+    /// `base_from_camera` for a frame whose bin the camera knows (or not),
+    /// or the `Fault(Config)` text saying what to configure.
+    pub fn base_from_camera(
+        &self,
+        bin: Option<&zerobp_core::frame::bin::BinBox>,
+        frame: &str,
+    ) -> Result<Rigid3, String> {
+        // The texts go on the wire too (at most 100 bytes there).
+        match (self, bin) {
+            (BaseFrame::Calibrated(t), _) => Ok(*t),
+            (BaseFrame::Bin, Some(b)) => Ok(b.camera_from_bin.inverse()),
+            (BaseFrame::Bin, None) => {
+                Err(format!("robot.frame = \"bin\" but {frame} has no known bin: set robot.base_from_camera"))
+            }
+            (BaseFrame::Missing, _) => {
+                Err("no hand-eye calibration: set robot.base_from_camera, or robot.frame = \"bin\" (sim cell)".into())
+            }
+        }
+    }
+
+    /// For the startup log and STATUS: where the poses go.
+    pub fn describe(&self) -> &'static str {
+        match self {
+            BaseFrame::Calibrated(_) => "poses in the robot base frame",
+            BaseFrame::Bin => "poses in the bin frame (robot.frame = \"bin\", a sim cell)",
+            BaseFrame::Missing => {
+                "no hand-eye calibration: every trigger answers Fault(Config) (set robot.base_from_camera from \
+                 zerobp calibrate hand-eye --out FILE, or robot.frame = \"bin\" for a sim cell)"
+            }
+        }
+    }
 }
 
 /// How grasps are chosen (from `[pick]`): the gripper, and the pipeline's
@@ -331,15 +368,9 @@ impl Estimator for PacEstimator {
             Ok(m) => m,
             Err(e) => return Outcome::Fault { code: FaultCode::Model, text: format!("{e:#}") },
         };
-        let base_from_camera = match (self.base, &capture.bin) {
-            (BaseFrame::Calibrated(t), _) => t,
-            (BaseFrame::Bin, Some(b)) => b.camera_from_bin.inverse(),
-            (BaseFrame::Bin, None) => {
-                return Outcome::Fault {
-                    code: FaultCode::Config,
-                    text: "no robot.base_from_camera and the camera does not know the bin: calibrate hand-eye".into(),
-                };
-            }
+        let base_from_camera = match self.base.base_from_camera(capture.bin.as_ref(), &capture.name) {
+            Ok(t) => t,
+            Err(text) => return Outcome::Fault { code: FaultCode::Config, text },
         };
         let prior = match (&capture.bin, self.calibrated_bin) {
             (Some(b), true) => BinPrior::Calibrated(*b),
@@ -466,10 +497,16 @@ pub fn run_worker(
             }
         };
         tracing::debug!(frame = %capture.name, "captured");
-        if reports.send(WorkerReport::Captured { seq }).is_err() || cancel.is_cancelled(seq) {
+        if reports.send(WorkerReport::Captured { seq }).is_err() {
             continue;
         }
-        let outcome = estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq));
+        // A cycle cancelled during its capture still ends with a report: it
+        // tells the controller the worker is free again (and is discarded).
+        let outcome = if cancel.is_cancelled(seq) {
+            Outcome::Fault { code: FaultCode::Timeout, text: "cancelled during the capture".into() }
+        } else {
+            estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq))
+        };
         let _ = reports.send(WorkerReport::Done { seq, outcome });
         camera.prepare_next();
     }
@@ -479,6 +516,105 @@ pub fn run_worker(
 mod tests {
     use super::*;
     use nalgebra::{Translation3, Vector3};
+
+    /// A camera whose capture outlasts the controller's patience: the
+    /// cycle is cancelled while it captures.
+    struct CancelledWhileCapturing(CancelFlag);
+
+    impl Camera for CancelledWhileCapturing {
+        fn capture(&mut self) -> Result<Capture> {
+            self.0.cancel(5);
+            let intrinsics = zerobp_core::geometry::camera::Intrinsics {
+                width: 2,
+                height: 2,
+                fx: 100.0,
+                fy: 100.0,
+                cx: 1.0,
+                cy: 1.0,
+            };
+            let depth = zerobp_core::frame::depth::DepthFrame::try_new(intrinsics, vec![1.0; 4])?;
+            Ok(Capture { depth, name: "late".into(), bin: None })
+        }
+        fn describe(&self) -> String {
+            "cancelled while capturing".into()
+        }
+    }
+
+    struct NeverEstimates;
+
+    impl Estimator for NeverEstimates {
+        fn preload(&mut self, _: u16) -> Result<()> {
+            Ok(())
+        }
+        fn estimate(&mut self, _: &Capture, _: u16, _: &(dyn Fn() -> bool + Sync)) -> Outcome {
+            Outcome::Pick {
+                grasp: PoseMm { x_mm: 0.0, y_mm: 0.0, z_mm: 0.0, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0 },
+                score: 1.0,
+                candidates: 1,
+            }
+        }
+        fn begin_reload(&self) -> Box<dyn FnOnce() -> PreparedReload + Send> {
+            Box::new(|| PreparedReload { table: Err("no store".into()), loaded: HashMap::new() })
+        }
+        fn finish_reload(&mut self, _: PreparedReload) -> ReloadReport {
+            ReloadReport::default()
+        }
+        fn part_ids(&self) -> BTreeSet<u16> {
+            BTreeSet::from([1])
+        }
+    }
+
+    #[test]
+    fn a_cycle_cancelled_during_its_capture_still_reports_its_end() {
+        // Without the final report the controller would wait for this
+        // worker forever (every later trigger Busy, then the watchdog).
+        let cancel = CancelFlag::default();
+        let (job_tx, job_rx) = std::sync::mpsc::channel();
+        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
+        job_tx.send(Job::Cycle { seq: 5, part_id: 1 }).expect("queue the job");
+        job_tx.send(Job::Stop).expect("queue the stop");
+        let camera = Box::new(CancelledWhileCapturing(cancel.clone()));
+        run_worker(camera, Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel);
+        let mut reports = Vec::new();
+        while let Ok(r) = rep_rx.try_recv() {
+            reports.push(r);
+        }
+        assert_eq!(reports.len(), 2, "{reports:?}");
+        assert_eq!(reports[0], WorkerReport::Captured { seq: 5 });
+        assert!(
+            matches!(
+                &reports[1],
+                WorkerReport::Done { seq: 5, outcome: Outcome::Fault { code: FaultCode::Timeout, .. } }
+            ),
+            "the end is reported, without a pose: {reports:?}"
+        );
+    }
+
+    #[test]
+    fn without_a_hand_eye_file_poses_go_out_only_when_the_bin_frame_is_said() {
+        use zerobp_core::frame::bin::BinBox;
+        let camera_from_bin = Rigid3::from_parts(
+            Translation3::new(0.1, -0.05, 1.0),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let bin = BinBox { camera_from_bin, inner_m: [0.4, 0.3, 0.2] };
+        // Neither a hand-eye file nor robot.frame = "bin": Fault(Config), bin or no bin.
+        for known in [Some(&bin), None] {
+            let e = BaseFrame::Missing.base_from_camera(known, "f").expect_err("no frame");
+            assert!(e.contains("robot.base_from_camera") && e.contains("robot.frame = \"bin\""), "{e}");
+            assert!(e.len() <= 100, "fits the wire's fault text: {e}");
+        }
+        // Said explicitly: the bin frame, where the camera knows the bin.
+        let t = BaseFrame::Bin.base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        let p_in_bin = t * (camera_from_bin * nalgebra::Point3::new(0.01, 0.02, 0.03));
+        assert!((p_in_bin - nalgebra::Point3::new(0.01, 0.02, 0.03)).norm() < 1e-12);
+        let e = BaseFrame::Bin.base_from_camera(None, "scene000001_im000002").expect_err("no bin");
+        assert!(e.contains("scene000001_im000002") && e.len() <= 100, "{e}");
+        // A hand-eye file wins over any bin.
+        let he = Rigid3::from_parts(Translation3::new(0.5, 0.0, 1.2), nalgebra::UnitQuaternion::identity());
+        let t = BaseFrame::Calibrated(he).base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        assert!((t.translation.vector - he.translation.vector).norm() < 1e-12);
+    }
 
     #[test]
     fn poses_go_out_in_mm_with_w_non_negative() {
