@@ -558,18 +558,21 @@ mod tests {
         }
     }
 
+    /// The signed volume of a closed mesh (divergence theorem): positive
+    /// when it is wound outward.
+    fn volume(mesh: &TriMesh) -> f64 {
+        let v = mesh.vertices();
+        mesh.triangles()
+            .iter()
+            .map(|t| v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0)
+            .sum()
+    }
+
     #[test]
     fn closed_surfaces_have_outward_normals() {
-        // Divergence theorem: a closed, outward-wound mesh has positive volume.
         for seed in 0..50 {
             let p = generate(seed);
-            let v = p.mesh.vertices();
-            let vol: f64 = p
-                .mesh
-                .triangles()
-                .iter()
-                .map(|t| v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0)
-                .sum();
+            let vol = volume(&p.mesh);
             assert!(vol > 0.0, "{:?} seed {seed}: volume {vol}", p.family);
         }
     }
@@ -587,16 +590,7 @@ mod tests {
                 let pb = zerobp_core::geometry::mesh::Aabb::of(&all).expect("pieces");
                 let mb = p.mesh.aabb();
                 assert!((pb.min - mb.min).max() < 1e-9 && (mb.max - pb.max).max() < 1e-9, "{family:?} {seed}");
-                // Every piece (and so the union) has outward-wound volume.
-                let v = p.mesh.vertices();
-                let vol: f64 = p
-                    .mesh
-                    .triangles()
-                    .iter()
-                    .map(|t| {
-                        v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0
-                    })
-                    .sum();
+                let vol = volume(&p.mesh);
                 assert!(vol > 0.0, "{family:?} seed {seed}: volume {vol}");
             }
         }
@@ -608,13 +602,7 @@ mod tests {
     #[test]
     fn a_cuboid_is_closed_and_outward() {
         let b = cuboid([0.01, 0.02, 0.03]).finish(Family::Zigzag, 0);
-        let v = b.mesh.vertices();
-        let vol: f64 = b
-            .mesh
-            .triangles()
-            .iter()
-            .map(|t| v[t[0] as usize].coords.dot(&v[t[1] as usize].coords.cross(&v[t[2] as usize].coords)) / 6.0)
-            .sum();
+        let vol = volume(&b.mesh);
         assert!((vol - 0.02 * 0.04 * 0.06).abs() < 1e-12, "{vol}");
     }
 
