@@ -1,5 +1,6 @@
 //! `zerobp eval` on a small BOP dataset written with zerobp-bop.
 
+use std::f64::consts::PI;
 use std::path::Path;
 
 use nalgebra::{Point3, Translation3, UnitQuaternion};
@@ -87,6 +88,18 @@ fn eval_prints_the_table_and_json() {
     // With visib-min 0.1 the buried B becomes a (missed) target.
     let o = run(&["eval", "--dataset", d, "--results", r, "--visib-min", "0.1"]);
     assert!(text(&o).0.contains("| 1 | ADD | 59.2 | 2 | 0.500 | 2 | 0.500 |"), "{:?}", text(&o));
+
+    // A flipped onto its half-turn twin: wrong by ADD (the part is declared
+    // asymmetric), right by ADD-S, which --add-s-all applies to every part.
+    let a = Rigid3::from_parts(Translation3::new(0.0, 0.0, 0.6), UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3));
+    let flip = a * Rigid3::from_parts(Translation3::identity(), UnitQuaternion::from_euler_angles(0.0, 0.0, PI));
+    let flipped = dir.path().join("flipped.csv");
+    write_results_csv(&flipped, &[PoseEstimate::from_camera_from_model(1, 0, 1, 0.9, &flip, 0.5)]).expect("results");
+    let f = flipped.to_str().expect("utf8");
+    let o = run(&["eval", "--dataset", d, "--results", f]);
+    assert!(text(&o).0.contains("| 1 | ADD | 59.2 | 1 | 0.000 | 2 | 0.000 |"), "{:?}", text(&o));
+    let o = run(&["eval", "--dataset", d, "--results", f, "--add-s-all"]);
+    assert!(text(&o).0.contains("| 1 | ADD-S (--add-s-all) | 59.2 | 1 | 1.000 | 2 | 0.500 |"), "{:?}", text(&o));
 }
 
 #[test]

@@ -15,7 +15,7 @@ use zerobp_bop::dataset::{Dataset, FrameRef};
 use zerobp_bop::eval::{EvalModels, ModelNaming, estimates, ground_truth, gt_obj_ids, load_eval_models};
 use zerobp_bop::results::read_results_csv;
 use zerobp_bop::robi::{RobiDataset, RobiSensor};
-use zerobp_core::metrics::{EstimateLimit, EvalParams, EvalReport, evaluate_with_progress};
+use zerobp_core::metrics::{EstimateLimit, EvalParams, EvalReport, ObjectModel, evaluate_with_progress};
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
@@ -58,6 +58,11 @@ pub struct EvalArgs {
     /// ROBI toolkit's cam/ folder has them.
     #[arg(long, requires = "robi")]
     robi_cam: Option<PathBuf>,
+    /// Score every part with ADD-S, symmetric or not: beside the default
+    /// run, the gap per part shows how many poses are flips onto a
+    /// (near-)symmetric twin rather than wrong placements.
+    #[arg(long)]
+    add_s_all: bool,
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
@@ -123,9 +128,17 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let models_dir = a.models.clone().unwrap_or_else(|| a.dataset.join("models"));
     let obj_ids = gt_obj_ids(&frames);
     let t = Instant::now();
-    let models = load_eval_models(&models_dir, &obj_ids, naming)
+    let mut models = load_eval_models(&models_dir, &obj_ids, naming)
         .with_context(|| format!("loading the part models from {}", models_dir.display()))?;
-    let objects = summarise(&models);
+    let mut objects = summarise(&models);
+    if a.add_s_all {
+        for (&obj_id, m) in models.models.iter_mut() {
+            *m = ObjectModel::try_new(obj_id, m.points().to_vec(), m.diameter_m(), true)?;
+        }
+        for o in &mut objects {
+            o.error = "ADD-S (--add-s-all)";
+        }
+    }
     for o in &objects {
         if o.info.starts_with("derived") {
             tracing::info!(obj_id = o.obj_id, symmetries = %o.symmetries, "no models_info.json: diameter {:.2} mm and symmetries derived from {}", o.diameter_mm, o.mesh.display());
