@@ -244,6 +244,9 @@ pub async fn serve(
     let mut next_wd = 0;
     // The last cycle's times, for STATUS.
     let mut last_cycle: Option<String> = None;
+    // Cycle jobs are numbered from 1; the controller cancels by seq, which
+    // a PLC may reuse, so a cancel goes to the job last started for it.
+    let (mut jobs, mut job_of_seq): (u64, Option<(u32, u64)>) = (0, None);
     let mut link_up = false;
     let mut dropped_frames = 0u64;
     notifier.ready();
@@ -311,9 +314,14 @@ pub async fn serve(
                     }
                     Action::StartCycle { seq, part_id } => {
                         tracing::debug!(seq, part_id, "trigger");
-                        job_tx.send(Job::Cycle { seq, part_id }).context("the pipeline thread stopped")?;
+                        jobs += 1;
+                        job_of_seq = Some((seq, jobs));
+                        job_tx.send(Job::Cycle { seq, part_id, job: jobs }).context("the pipeline thread stopped")?;
                     }
-                    Action::Cancel { seq } => cancel.cancel(seq),
+                    Action::Cancel { seq } => match job_of_seq {
+                        Some((s, job)) if s == seq => cancel.cancel(job),
+                        _ => tracing::warn!(seq, "cancel of a cycle that was never started"),
+                    },
                     Action::Event(ev) => {
                         log_event(&ev);
                         if let Event::CycleDone { cycle_ms, capture_ms, .. } = ev {
@@ -349,7 +357,7 @@ pub async fn serve(
     let _ = link.await;
     // The worker finishes its current cycle (bounded by the estimator's own
     // cancellation) and exits when the job channel closes.
-    cancel.cancel(u32::MAX);
+    cancel.cancel_all();
     let _ = tokio::task::spawn_blocking(move || worker.join()).await;
     Ok(ctl.counters)
 }

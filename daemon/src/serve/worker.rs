@@ -430,6 +430,8 @@ pub enum Job {
     Cycle {
         seq: u32,
         part_id: u16,
+        /// The run loop's number of this cycle (from 1), for [`CancelFlag`].
+        job: u64,
     },
     /// Re-read the installed parts: loads new models on a helper thread.
     Reload,
@@ -439,19 +441,25 @@ pub enum Job {
     Stop,
 }
 
-/// The seq the controller has cancelled (u64::MAX: none).
+/// Which cycles the controller has cancelled, by job number: the run loop
+/// numbers every cycle job from 1 upwards, so the flag holds the highest
+/// cancelled one (0: none). A cancel that reaches the flag before the worker
+/// starts its cycle still holds when it starts, and an old cancel never
+/// touches a later cycle — even one whose trigger reuses the seq.
 #[derive(Debug, Clone, Default)]
 pub struct CancelFlag(Arc<AtomicU64>);
 
 impl CancelFlag {
-    pub fn cancel(&self, seq: u32) {
-        self.0.store(seq as u64, Ordering::SeqCst);
+    /// Cancels cycle job `job` (and any older one still running).
+    pub fn cancel(&self, job: u64) {
+        self.0.fetch_max(job, Ordering::SeqCst);
     }
-    pub fn is_cancelled(&self, seq: u32) -> bool {
-        self.0.load(Ordering::SeqCst) == seq as u64
-    }
-    fn clear(&self) {
+    /// Cancels every cycle, running or queued (the daemon is stopping).
+    pub fn cancel_all(&self) {
         self.0.store(u64::MAX, Ordering::SeqCst);
+    }
+    pub fn is_cancelled(&self, job: u64) -> bool {
+        self.0.load(Ordering::SeqCst) >= job
     }
 }
 
@@ -465,8 +473,8 @@ pub fn run_worker(
     cancel: CancelFlag,
 ) {
     while let Ok(job) = jobs.recv() {
-        let (seq, part_id) = match job {
-            Job::Cycle { seq, part_id } => (seq, part_id),
+        let (seq, part_id, job) = match job {
+            Job::Cycle { seq, part_id, job } => (seq, part_id, job),
             Job::Reload => {
                 let job = estimator.begin_reload();
                 let back = requeue.clone();
@@ -487,7 +495,6 @@ pub fn run_worker(
         };
         let span = tracing::info_span!("cycle", seq, part_id);
         let _enter = span.enter();
-        cancel.clear();
         let capture = match camera.capture() {
             Ok(c) => c,
             Err(e) => {
@@ -502,10 +509,10 @@ pub fn run_worker(
         }
         // A cycle cancelled during its capture still ends with a report: it
         // tells the controller the worker is free again (and is discarded).
-        let outcome = if cancel.is_cancelled(seq) {
-            Outcome::Fault { code: FaultCode::Timeout, text: "cancelled during the capture".into() }
+        let outcome = if cancel.is_cancelled(job) {
+            Outcome::Fault { code: FaultCode::Timeout, text: "cancelled before or during the capture".into() }
         } else {
-            estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(seq))
+            estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(job))
         };
         let _ = reports.send(WorkerReport::Done { seq, outcome });
         camera.prepare_next();
@@ -523,7 +530,28 @@ mod tests {
 
     impl Camera for CancelledWhileCapturing {
         fn capture(&mut self) -> Result<Capture> {
-            self.0.cancel(5);
+            self.0.cancel(1);
+            still()
+        }
+        fn describe(&self) -> String {
+            "cancelled while capturing".into()
+        }
+    }
+
+    /// A camera that captures at once.
+    struct Still;
+
+    impl Camera for Still {
+        fn capture(&mut self) -> Result<Capture> {
+            still()
+        }
+        fn describe(&self) -> String {
+            "still".into()
+        }
+    }
+
+    fn still() -> Result<Capture> {
+        {
             let intrinsics = zerobp_core::geometry::camera::Intrinsics {
                 width: 2,
                 height: 2,
@@ -534,9 +562,6 @@ mod tests {
             };
             let depth = zerobp_core::frame::depth::DepthFrame::try_new(intrinsics, vec![1.0; 4])?;
             Ok(Capture { depth, name: "late".into(), bin: None })
-        }
-        fn describe(&self) -> String {
-            "cancelled while capturing".into()
         }
     }
 
@@ -571,7 +596,7 @@ mod tests {
         let cancel = CancelFlag::default();
         let (job_tx, job_rx) = std::sync::mpsc::channel();
         let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
-        job_tx.send(Job::Cycle { seq: 5, part_id: 1 }).expect("queue the job");
+        job_tx.send(Job::Cycle { seq: 5, part_id: 1, job: 1 }).expect("queue the job");
         job_tx.send(Job::Stop).expect("queue the stop");
         let camera = Box::new(CancelledWhileCapturing(cancel.clone()));
         run_worker(camera, Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel);
@@ -588,6 +613,31 @@ mod tests {
             ),
             "the end is reported, without a pose: {reports:?}"
         );
+    }
+
+    #[test]
+    fn a_cancel_before_the_cycle_starts_holds_and_never_reaches_a_later_cycle() {
+        let cancel = CancelFlag::default();
+        let (job_tx, job_rx) = std::sync::mpsc::channel();
+        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
+        // Job 1 is cancelled while it waits in the queue (the worker is
+        // still busy elsewhere); job 2 retries the same seq.
+        job_tx.send(Job::Cycle { seq: 7, part_id: 1, job: 1 }).expect("queue");
+        cancel.cancel(1);
+        job_tx.send(Job::Cycle { seq: 7, part_id: 1, job: 2 }).expect("queue");
+        job_tx.send(Job::Stop).expect("queue the stop");
+        run_worker(Box::new(Still), Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel.clone());
+        let mut done = Vec::new();
+        while let Ok(r) = rep_rx.try_recv() {
+            if let WorkerReport::Done { outcome, .. } = r {
+                done.push(outcome);
+            }
+        }
+        assert_eq!(done.len(), 2, "{done:?}");
+        assert!(matches!(done[0], Outcome::Fault { code: FaultCode::Timeout, .. }), "{done:?}");
+        assert!(matches!(done[1], Outcome::Pick { .. }), "the old cancel reached the retry: {done:?}");
+        cancel.cancel_all();
+        assert!(cancel.is_cancelled(u64::MAX - 1));
     }
 
     #[test]
