@@ -550,19 +550,36 @@ mod tests {
         }
     }
 
+    /// A 2×2 frame at 1 m.
     fn still() -> Result<Capture> {
-        {
-            let intrinsics = zerobp_core::geometry::camera::Intrinsics {
-                width: 2,
-                height: 2,
-                fx: 100.0,
-                fy: 100.0,
-                cx: 1.0,
-                cy: 1.0,
-            };
-            let depth = zerobp_core::frame::depth::DepthFrame::try_new(intrinsics, vec![1.0; 4])?;
-            Ok(Capture { depth, name: "late".into(), bin: None })
+        let intrinsics =
+            zerobp_core::geometry::camera::Intrinsics { width: 2, height: 2, fx: 100.0, fy: 100.0, cx: 1.0, cy: 1.0 };
+        let depth = zerobp_core::frame::depth::DepthFrame::try_new(intrinsics, vec![1.0; 4])?;
+        Ok(Capture { depth, name: "late".into(), bin: None })
+    }
+
+    /// Runs cycle jobs `(seq, job)` of part 1 (then a stop) through a
+    /// worker with `camera` and [`NeverEstimates`], `before` called once
+    /// they are queued; the worker's reports in order.
+    fn run_jobs(
+        camera: Box<dyn Camera>,
+        jobs: &[(u32, u64)],
+        cancel: &CancelFlag,
+        before: impl FnOnce(),
+    ) -> Vec<WorkerReport> {
+        let (job_tx, job_rx) = std::sync::mpsc::channel();
+        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
+        for &(seq, job) in jobs {
+            job_tx.send(Job::Cycle { seq, part_id: 1, job }).expect("queue the job");
         }
+        job_tx.send(Job::Stop).expect("queue the stop");
+        before();
+        run_worker(camera, Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel.clone());
+        let mut reports = Vec::new();
+        while let Ok(r) = rep_rx.try_recv() {
+            reports.push(r);
+        }
+        reports
     }
 
     struct NeverEstimates;
@@ -594,16 +611,8 @@ mod tests {
         // Without the final report the controller would wait for this
         // worker forever (every later trigger Busy, then the watchdog).
         let cancel = CancelFlag::default();
-        let (job_tx, job_rx) = std::sync::mpsc::channel();
-        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
-        job_tx.send(Job::Cycle { seq: 5, part_id: 1, job: 1 }).expect("queue the job");
-        job_tx.send(Job::Stop).expect("queue the stop");
         let camera = Box::new(CancelledWhileCapturing(cancel.clone()));
-        run_worker(camera, Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel);
-        let mut reports = Vec::new();
-        while let Ok(r) = rep_rx.try_recv() {
-            reports.push(r);
-        }
+        let reports = run_jobs(camera, &[(5, 1)], &cancel, || {});
         assert_eq!(reports.len(), 2, "{reports:?}");
         assert_eq!(reports[0], WorkerReport::Captured { seq: 5 });
         assert!(
@@ -618,21 +627,16 @@ mod tests {
     #[test]
     fn a_cancel_before_the_cycle_starts_holds_and_never_reaches_a_later_cycle() {
         let cancel = CancelFlag::default();
-        let (job_tx, job_rx) = std::sync::mpsc::channel();
-        let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
         // Job 1 is cancelled while it waits in the queue (the worker is
         // still busy elsewhere); job 2 retries the same seq.
-        job_tx.send(Job::Cycle { seq: 7, part_id: 1, job: 1 }).expect("queue");
-        cancel.cancel(1);
-        job_tx.send(Job::Cycle { seq: 7, part_id: 1, job: 2 }).expect("queue");
-        job_tx.send(Job::Stop).expect("queue the stop");
-        run_worker(Box::new(Still), Box::new(NeverEstimates), job_rx, job_tx.clone(), rep_tx, cancel.clone());
-        let mut done = Vec::new();
-        while let Ok(r) = rep_rx.try_recv() {
-            if let WorkerReport::Done { outcome, .. } = r {
-                done.push(outcome);
-            }
-        }
+        let reports = run_jobs(Box::new(Still), &[(7, 1), (7, 2)], &cancel, || cancel.cancel(1));
+        let done: Vec<Outcome> = reports
+            .into_iter()
+            .filter_map(|r| match r {
+                WorkerReport::Done { outcome, .. } => Some(outcome),
+                _ => None,
+            })
+            .collect();
         assert_eq!(done.len(), 2, "{done:?}");
         assert!(matches!(done[0], Outcome::Fault { code: FaultCode::Timeout, .. }), "{done:?}");
         assert!(matches!(done[1], Outcome::Pick { .. }), "the old cancel reached the retry: {done:?}");
