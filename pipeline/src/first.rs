@@ -153,8 +153,8 @@ struct Waiting {
 pub struct FirstResult {
     /// Verified candidates (duplicates suppressed), best first.
     pub candidates: Vec<Candidate>,
-    /// Per candidate: the pixels it was registered on (or, recalled, the
-    /// pixels it explained last cycle).
+    /// Per candidate: every `reuse.pixel_stride`-th pixel it was registered
+    /// on (or, recalled, the pixels it explained last cycle).
     pub pixels: Vec<Vec<u32>>,
     /// Recalled poses offered (re-verified on this frame).
     pub reused: usize,
@@ -176,8 +176,8 @@ pub struct FirstResult {
 /// The best pick so far and what the grasp checks saw.
 #[derive(Default)]
 struct Tried {
-    /// The best pick, with the pose it grasps.
-    best: Option<(PickChoice, Candidate)>,
+    /// The best pick, with the index of the pose it grasps.
+    best: Option<(PickChoice, usize)>,
     rejections: RejectionCounts,
     considered: usize,
     /// Poses grasp-checked.
@@ -195,9 +195,10 @@ impl Tried {
         scene: &PickScene<'_>,
         pick: &PickSettings,
     ) {
+        let ks: Vec<usize> = ks.filter(|&k| poses[k].1 >= pick.min_score).collect();
         let new: Vec<PoseCandidate> = ks
-            .filter(|&k| poses[k].1 >= pick.min_score)
-            .map(|k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
+            .iter()
+            .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
             .collect();
         if new.is_empty() {
             return;
@@ -208,8 +209,8 @@ impl Tried {
                 self.considered += c.considered;
                 self.rejections += c.rejections;
                 if self.best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
-                    let k = new[c.candidate];
-                    self.best = Some((c, Candidate { camera_from_model: k.camera_from_model, score: k.score }));
+                    let k = ks[c.candidate];
+                    self.best = Some((c, k));
                 }
             }
             Err(np) => {
@@ -250,7 +251,8 @@ pub fn pick_first(
         if unchanged(k) { deferred.push(wt) } else { queue.push(wt) }
     }
     let explain_tol = sp.explain_tol_frac * model.diameter_m;
-    // Every pose kept so far, with the pixels it was registered on.
+    // Every pose kept so far, with (a sample of) the pixels of its part.
+    let stride = params.reuse.pixel_stride.max(1);
     let mut poses: Vec<(Rigid3, f64)> = Vec::new();
     let mut sources: Vec<Vec<u32>> = Vec::new();
     let mut tried = Tried::default();
@@ -332,7 +334,7 @@ pub fn pick_first(
         let start = poses.len();
         for (pose, score, pixels) in fresh {
             poses.push((pose, score));
-            sources.push(pixels);
+            sources.push(pixels.iter().step_by(stride).copied().collect());
         }
         let keep = kept(&poses, model, params);
         tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
@@ -344,7 +346,8 @@ pub fn pick_first(
     let mut pixels: Vec<Vec<u32>> = keep.iter().map(|&k| std::mem::take(&mut sources[k])).collect();
     let Tried { best, rejections, considered, checked } = tried;
     let choice = match best {
-        Some((mut c, chosen)) => {
+        Some((mut c, k)) => {
+            let chosen = Candidate { camera_from_model: poses[k].0, score: poses[k].1 };
             // A later, better-scored duplicate may have suppressed the
             // chosen pose; its grasp ranked lower, so the pick stands and
             // its pose is listed.
@@ -353,8 +356,7 @@ pub fn pick_first(
                 None => {
                     let at = candidates.iter().position(|k| k.score < chosen.score).unwrap_or(candidates.len());
                     candidates.insert(at, chosen);
-                    let from = poses.iter().position(|p| p.0 == chosen.camera_from_model && p.1 == chosen.score);
-                    pixels.insert(at, from.map(|k| sources[k].clone()).unwrap_or_default());
+                    pixels.insert(at, std::mem::take(&mut sources[k]));
                     at
                 }
             };
@@ -563,6 +565,16 @@ mod tests {
         for c in &r2.candidates {
             let was = r1.candidates.iter().find(|k| same(&k.camera_from_model, &c.camera_from_model)).expect("kept");
             assert!((c.score - was.score).abs() < 1e-9 && c.score > 0.5, "{}", brief(&r2));
+        }
+        // A pose reused again keeps its pixels (it explains them still).
+        for m in &m2.poses {
+            let was = m1.poses.iter().find(|k| same(&k.camera_from_model, &m.camera_from_model)).expect("remembered");
+            assert!(
+                !m.pixels.is_empty() && m.pixels == was.pixels,
+                "{} against {} pixels",
+                m.pixels.len(),
+                was.pixels.len()
+            );
         }
 
         // The second pick missed (its part is still there) and a corner part

@@ -242,7 +242,8 @@ pub struct Reuse {
     /// turned to it, anew at each capture), but a part that is gone leaves
     /// the floor or another part measured behind it, whose depth differs.
     pub min_valid_share: f64,
-    /// Pixels of a pose compared (every n-th of those it explained).
+    /// Pixels of a pose remembered (every n-th of those it was registered
+    /// on, kept where it explains them) and of a segment compared.
     pub pixel_stride: usize,
 }
 

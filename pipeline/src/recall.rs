@@ -56,8 +56,10 @@ pub struct Recall {
 }
 
 impl Recall {
-    /// Remembers `df` and `poses` (camera_from_model, score, the pixels it
-    /// was registered on); each pose keeps the pixels it explains.
+    /// Remembers `df` and `poses` (camera_from_model, score, pixels of its
+    /// part: a sample of those it was registered on, or those it explained
+    /// last cycle); each pose keeps the ones it explains on `df`, so a pose
+    /// reused cycle after cycle keeps its pixels rather than thinning them.
     pub fn remember(
         df: &DepthFrame,
         poses: &[(Rigid3, f64, &[u32])],
@@ -67,13 +69,11 @@ impl Recall {
     ) -> Self {
         let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
         let explain_tol = params.second_pass.explain_tol_frac * model.diameter_m;
-        let stride = params.reuse.pixel_stride.max(1);
         let poses = poses
             .iter()
             .map(|&(pose, score, pixels)| {
-                let probe: Vec<u32> = pixels.iter().step_by(stride).copied().collect();
-                let on = explained(df, &probe, &model.tree, &pose, explain_tol);
-                let pixels = probe.iter().zip(&on).filter(|&(_, &x)| x).map(|(&p, _)| p).collect();
+                let on = explained(df, pixels, &model.tree, &pose, explain_tol);
+                let pixels = pixels.iter().zip(&on).filter(|&(_, &x)| x).map(|(&p, _)| p).collect();
                 let plain = verify_pose(df, &model.points, &model.normals, &pose, tol).score;
                 let fit = if plain > 0.0 { (score / plain).min(1.0) } else { 0.0 };
                 Remembered { camera_from_model: pose, score, fit, pixels }
