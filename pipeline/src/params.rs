@@ -188,6 +188,13 @@ impl Default for Verify {
     }
 }
 
+impl Verify {
+    /// The agreement tolerance for a part of `diameter_m`.
+    pub fn tol_m(&self, diameter_m: f64) -> f64 {
+        (self.tol_frac * diameter_m).max(self.tol_min_m)
+    }
+}
+
 /// Settings of the pick-first cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

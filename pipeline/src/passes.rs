@@ -107,7 +107,7 @@ pub fn register_pixels(
     let pts: Vec<Point3<f64>> = pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
     let r = model.registrar.register(&pts).ok()?;
     let pose = resolve_near_symmetry(df, &pts, model, r.camera_from_model, params);
-    let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+    let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
     Some((pose, v.score * r.inlier_fraction.sqrt()))
 }

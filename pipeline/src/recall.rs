@@ -67,7 +67,7 @@ impl Recall {
         model: &PartModel,
         params: &PipelineParams,
     ) -> Self {
-        let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+        let tol = params.verify.tol_m(model.diameter_m);
         let explain_tol = params.second_pass.explain_tol_frac * model.diameter_m;
         let poses = poses
             .iter()
@@ -95,9 +95,6 @@ pub struct Recalled {
     /// Remembered poses whose pixels did not change, re-verified on the new
     /// depth: (camera_from_model, new score, their pixels).
     pub poses: Vec<(Rigid3, f64, Vec<u32>)>,
-    /// Remembered poses not offered: their pixels changed, or the last pick
-    /// was made on them.
-    pub dropped: usize,
     /// Per segment of the new frame: its pixels kept their depth.
     pub unchanged: Vec<bool>,
 }
@@ -113,7 +110,7 @@ pub fn recheck(
 ) -> Recalled {
     let r = &params.reuse;
     if !last.comparable(df) {
-        return Recalled { dropped: last.poses.len(), unchanged: vec![false; segments.len()], ..Recalled::default() };
+        return Recalled { poses: Vec::new(), unchanged: vec![false; segments.len()] };
     }
     let now = df.depth_m();
     // Whether pixel i's depth changed (None: missing in either capture).
@@ -136,17 +133,14 @@ pub fn recheck(
     let still = |(ch, both, n): (usize, usize, usize)| {
         n > 0 && both as f64 >= r.min_valid_share * n as f64 && ch as f64 <= r.max_changed_share * both as f64
     };
-    let tol = (params.verify.tol_frac * model.diameter_m).max(params.verify.tol_min_m);
+    let tol = params.verify.tol_m(model.diameter_m);
     let mut out = Recalled::default();
     for m in &last.poses {
-        let was_sent = last.sent.is_some_and(|s| {
-            s.rotation.angle_to(&m.camera_from_model.rotation) < 1e-9
-                && (s.translation.vector - m.camera_from_model.translation.vector).norm() < 1e-9
-        });
+        // The pick's pose was remembered as it was sent: the same value.
+        let was_sent = last.sent == Some(m.camera_from_model);
         let t = tally(&m.pixels, 1);
         tracing::debug!(was_sent, changed = t.0, compared = t.1, pixels = t.2, score = m.score, "recalled pose");
         if was_sent || !still(t) {
-            out.dropped += 1;
             continue;
         }
         let v = verify_pose(df, &model.points, &model.normals, &m.camera_from_model, tol);
