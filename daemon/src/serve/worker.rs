@@ -139,10 +139,11 @@ pub struct PacEstimator {
     pub graphs: Option<Arc<zerobp_learned::PacGraphs>>,
     models: HashMap<String, Arc<PickablePart>>,
     cycles: u64,
-    /// What the last cycle left for reuse: its part id, model name and
-    /// poses ([`zerobp_pipeline::recall`]); re-verified on the next
-    /// capture of the same part and model, never sent as they are.
-    recall: Option<(u16, String, Recall)>,
+    /// What the last cycle left for reuse ([`zerobp_pipeline::recall`]),
+    /// with the loaded model it was made with: re-verified on the next
+    /// capture with that very model (a reload makes a new one), never sent
+    /// as it is.
+    recall: Option<(std::sync::Weak<PickablePart>, Recall)>,
 }
 
 impl PacEstimator {
@@ -380,16 +381,16 @@ impl Estimator for PacEstimator {
         let t0 = std::time::Instant::now();
         let mut stages: Vec<(Stage, u64)> = Vec::with_capacity(3);
         let mut on_stage = |s: Stage| stages.push((s, t0.elapsed().as_millis() as u64));
-        // The last cycle's poses, when it was of this part and model.
-        let name = self.parts.get(&part_id).cloned().unwrap_or_default();
-        let last = self.recall.take().filter(|(id, n, _)| *id == part_id && *n == name).map(|r| r.2);
+        // The last cycle's poses, when it was of this same loaded model.
+        let last =
+            self.recall.take().filter(|(m, _)| std::sync::Weak::ptr_eq(m, &Arc::downgrade(&loaded))).map(|r| r.1);
         let cycle_frame =
             CycleFrame { depth: df, prior: &prior, base_from_camera: &base_from_camera, last: last.as_ref() };
         let mut frame =
             pick_in_frame(&cycle_frame, &loaded, &self.params, &self.pick.settings, should_stop, &mut on_stage);
         // A cancelled cycle's poses are incomplete: the next one starts afresh.
         if !should_stop() {
-            self.recall = frame.recall.take().map(|r| (part_id, name, r));
+            self.recall = frame.recall.take().map(|r| (Arc::downgrade(&loaded), r));
         }
         tracing::debug!(
             segments = frame.segments,
