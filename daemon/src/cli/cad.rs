@@ -384,6 +384,20 @@ fn info(a: InfoArgs) -> Result<()> {
                 orders.join(", ")
             );
         }
+        // The twins the pipeline judges each pose against: rotations that
+        // map most of the surface onto itself without being symmetries.
+        let twins = zerobp_pipeline::part::near_symmetries(
+            &mesh,
+            &prepared.model.body.symmetries,
+            &zerobp_pipeline::PipelineParams::default().twins,
+        );
+        println!("near-symmetric twins judged per pose: {}", twins.len());
+        for t in twins {
+            let w = t.rotation.scaled_axis();
+            let angle = w.norm();
+            let axis = if angle > 0.0 { w / angle } else { w };
+            println!("  {:.1}° about ({:+.3}, {:+.3}, {:+.3})", angle.to_degrees(), axis.x, axis.y, axis.z);
+        }
     }
     Ok(())
 }
