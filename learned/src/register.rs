@@ -504,7 +504,7 @@ pub fn register_report(
     // ICP from the best distinct hypotheses; two-sided agreement picks the winner.
     let t4 = Instant::now();
     let refine = RefineModel { points: &model.points0, normals: &model.normals0, tree: &model.tree0 };
-    let (camera_from_centred, icp) = refine_hypotheses(
+    let best = refine_hypotheses(
         &scene0,
         &refine,
         &scored,
@@ -513,15 +513,17 @@ pub fn register_report(
         d,
         IcpStarts { coarse: params.icp_starts, fine: params.icp_starts },
     )
+    .into_iter()
+    .next()
     .ok_or(LearnedError::NoHypothesis)?;
     timings.icp_s = t4.elapsed().as_secs_f64();
-    let inliers = count(&camera_from_centred, thr);
+    let inliers = count(&best.camera_from_centred, thr);
     Ok(LearnedReport {
         result: PacResult {
-            camera_from_model: camera_from_centred * to_model_frame,
+            camera_from_model: best.camera_from_centred * to_model_frame,
             inliers,
             inlier_fraction: inliers as f64 / scene0.len() as f64,
-            icp,
+            icp: best.icp,
         },
         subset,
         coarse_poses,

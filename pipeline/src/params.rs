@@ -180,11 +180,28 @@ pub struct Verify {
     pub duplicate_translation_frac: f64,
     /// …and this rotation (radians, symmetry-aware) are one instance.
     pub duplicate_rotation_rad: f64,
+    /// A pose verifying below this score is searched around
+    /// ([`crate::passes::rescue`]): turned in the image plane and about the
+    /// part's principal axes, the most promising turns settled by ICP
+    /// (0 = never).
+    pub rescue_below: f64,
+    /// Turns settled by ICP in that search (of 14): the coarse pass…
+    pub rescue_starts: usize,
+    /// …and the fine pass, for those agreeing best after the coarse one.
+    pub rescue_fine: usize,
 }
 
 impl Default for Verify {
     fn default() -> Self {
-        Self { tol_frac: 0.02, tol_min_m: 0.002, duplicate_translation_frac: 0.1, duplicate_rotation_rad: 0.5 }
+        Self {
+            tol_frac: 0.02,
+            tol_min_m: 0.002,
+            duplicate_translation_frac: 0.1,
+            duplicate_rotation_rad: 0.5,
+            rescue_below: 0.3,
+            rescue_starts: 14,
+            rescue_fine: 4,
+        }
     }
 }
 

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use zerobp_core::geometry::mesh::TriMesh;
 use zerobp_core::geometry::spatial::KdTree3;
@@ -144,6 +144,10 @@ pub struct PartModel {
     /// itself without being symmetries: a hole or a boss on one side only.
     /// A registered pose is checked against each of these twins.
     pub near_symmetries: Vec<Rigid3>,
+    /// Centroid of `points` and their principal axes (columns, model
+    /// frame): the pivot and axes of the search around a failed pose.
+    pub centroid: Point3<f64>,
+    pub principal_axes: Matrix3<f64>,
     pub diameter_m: f64,
     pub symmetries: Symmetries,
     /// The FPFH side, kept for the learned backend's fallback.
@@ -169,7 +173,10 @@ impl PartModel {
         let near_symmetries = part.mesh.map(|m| near_symmetries(m, part.symmetries, &params.twins)).unwrap_or_default();
         tracing::info!(part = %what, near_symmetries = near_symmetries.len(), "registration model ready");
         let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
+        let (centroid, principal_axes) = principal_frame(&points);
         Ok(Self {
+            centroid,
+            principal_axes,
             registrar: Box::new(fpfh.clone()),
             tree: KdTree3::new(&points),
             dense_tree: KdTree3::new(part.samples),
@@ -207,6 +214,18 @@ impl PartModel {
     pub fn backend_name(&self) -> &str {
         self.registrar.name()
     }
+}
+
+/// Centroid and principal axes (eigenvectors of the covariance, columns) of
+/// `points`.
+fn principal_frame(points: &[Point3<f64>]) -> (Point3<f64>, Matrix3<f64>) {
+    let n = points.len().max(1) as f64;
+    let c = points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
+    let cov = points.iter().fold(Matrix3::zeros(), |m, p| {
+        let d = p.coords - c;
+        m + d * d.transpose()
+    }) / n;
+    (Point3::from(c), cov.symmetric_eigen().eigenvectors)
 }
 
 /// The rotations of `mesh` that pass one of the loose symmetry tests of

@@ -18,6 +18,7 @@ use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_f
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
+use zerobp_core::registration::pac::{IcpStarts, RefineModel, refine_hypotheses};
 
 use crate::frame::min_segment_pixels;
 use crate::params::PipelineParams;
@@ -109,7 +110,76 @@ pub fn register_pixels(
     let pose = resolve_near_symmetry(df, &pts, model, r.camera_from_model, params);
     let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
-    Some((pose, v.score * r.inlier_fraction.sqrt()))
+    let found = (pose, v.score * r.inlier_fraction.sqrt());
+    if v.score >= params.verify.rescue_below {
+        return Some(found);
+    }
+    Some(rescue(df, &pts, model, found, params))
+}
+
+/// The search around a pose that failed verification (`found`: the pose
+/// and its score). A pose in the right place but turned wrong — a plate
+/// rotated in its own plane, a part flipped over onto its other face —
+/// explains the segment's points nearly as well as the right one, so the
+/// registrar's ranking cannot tell them apart; the frame can. The pose is
+/// turned about its centroid: in the image plane by ±30°, ±60° and 180°, and
+/// by quarter and half turns about the part's principal axes. The turns are
+/// ranked by a loose verification (the turned pose is not settled yet),
+/// the best `verify.rescue_starts` settled by ICP on the segment's points
+/// and verified; the best of those replaces `found` when it scores higher.
+pub fn rescue(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    found: (Rigid3, f64),
+    params: &PipelineParams,
+) -> (Rigid3, f64) {
+    let d = model.diameter_m;
+    let tol = params.verify.tol_m(d);
+    let voxel = params.pac.voxel_frac * d;
+    let inlier_m = 1.5 * voxel;
+    let pose = found.0;
+    let c_cam = pose * model.centroid;
+    // Turns about the centroid, as camera_from_model poses.
+    let about_camera = |axis: Vector3<f64>, angle: f64| {
+        let r = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+        Rigid3::from_parts(nalgebra::Translation3::from(c_cam.coords), r)
+            * Rigid3::translation(-c_cam.x, -c_cam.y, -c_cam.z)
+            * pose
+    };
+    let mut starts: Vec<Rigid3> =
+        [1, -1, 2, -2, 6].iter().map(|&k| about_camera(c_cam.coords, k as f64 * std::f64::consts::PI / 6.0)).collect();
+    for a in 0..3 {
+        let axis = pose.rotation * model.principal_axes.column(a).into_owned();
+        for angle in [std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::FRAC_PI_2] {
+            starts.push(about_camera(axis, angle));
+        }
+    }
+    let loose = 2.5 * tol;
+    let mut ranked: Vec<(f64, Rigid3)> =
+        starts.into_iter().map(|p| (verify_pose(df, &model.points, &model.normals, &p, loose).score, p)).collect();
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let k = params.verify.rescue_starts;
+    let scored: Vec<(Rigid3, usize)> = ranked.into_iter().take(k).map(|(_, p)| (p, 0)).collect();
+    // The twins' coarser grid: these starts are settled, not ranked finely.
+    let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(points, params.twins.icp_voxel_frac * d) else {
+        return found;
+    };
+    let refine = RefineModel { points: &model.points, normals: &model.normals, tree: &model.tree };
+    let fine = params.verify.rescue_fine.min(k);
+    let refined = refine_hypotheses(&vs.points, &refine, &scored, voxel, inlier_m, d, IcpStarts { coarse: k, fine });
+    let stride = (points.len() / 400).max(1);
+    let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
+    let mut best = found;
+    for r in refined {
+        let p = r.camera_from_centred;
+        let share = model.tree.count_within(&probe, &p.inverse(), inlier_m) as f64 / probe.len().max(1) as f64;
+        let score = verify_pose(df, &model.points, &model.normals, &p, tol).score * share.sqrt();
+        if score > best.1 {
+            best = (p, score);
+        }
+    }
+    best
 }
 
 /// `f` over `items` on up to `threads` scoped threads, in order; an item is
@@ -437,6 +507,62 @@ mod tests {
         // The right pose stays.
         let kept = resolve_near_symmetry(&df, &points, &model, truth, &params);
         assert!(close(&kept, &truth, 3.0, 2.0));
+    }
+
+    /// A backend that always answers `pose`, with every point an inlier.
+    #[derive(Debug)]
+    struct Answers(Rigid3);
+
+    impl zerobp_core::registration::pac::Registrar for Answers {
+        fn name(&self) -> &str {
+            "fixed"
+        }
+        fn register(
+            &self,
+            pts: &[Point3<f64>],
+        ) -> Result<zerobp_core::registration::pac::PacResult, zerobp_core::registration::pac::RegistrationError>
+        {
+            Ok(zerobp_core::registration::pac::PacResult {
+                camera_from_model: self.0,
+                inliers: pts.len(),
+                inlier_fraction: 1.0,
+                icp: None,
+            })
+        }
+    }
+
+    #[test]
+    fn a_pose_turned_in_place_is_searched_back_to_the_frame() {
+        let mesh = bracket();
+        let mut model = model_of(&mesh);
+        let truth = Rigid3::new(Vector3::new(0.005, -0.01, 0.42), Vector3::new(0.35, 0.2, 0.5));
+        let (df, owner) = render(&[(&mesh, truth)]);
+        let pixels: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] == 1).map(|i| i as u32).collect();
+        let c = truth * model.centroid;
+        let about = |axis: Vector3<f64>, angle: f64| {
+            Rigid3::from_parts(
+                Translation3::from(c.coords),
+                UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle),
+            ) * Rigid3::translation(-c.x, -c.y, -c.z)
+                * truth
+        };
+        // Turned in the image plane; flipped over about a principal axis.
+        let axis = truth.rotation * model.principal_axes.column(0).into_owned();
+        let params = PipelineParams::default();
+        let mut off = params.clone();
+        off.verify.rescue_below = 0.0;
+        for wrong in [about(c.coords, 0.55), about(axis, std::f64::consts::PI)] {
+            model.registrar = Box::new(Answers(wrong));
+            let (kept, low) = register_pixels(&df, &pixels, &model, &off).expect("a pose");
+            assert!(!close(&kept, &truth, 10.0, 5.0), "the wrong pose is the registrar's answer");
+            let (found, score) = register_pixels(&df, &pixels, &model, &params).expect("a pose");
+            assert!(close(&found, &truth, 3.0, 2.0), "searched back: {found:?}");
+            assert!(score > low && score >= params.verify.rescue_below, "{low} → {score}");
+        }
+        // A right pose is not searched around.
+        model.registrar = Box::new(Answers(truth));
+        let (kept, _) = register_pixels(&df, &pixels, &model, &params).expect("a pose");
+        assert!(close(&kept, &truth, 0.5, 0.5));
     }
 
     /// Two brackets side by side; the first is cut into a large and a small

@@ -466,7 +466,7 @@ pub fn register(
     scored.sort_by_key(|s| std::cmp::Reverse(s.1));
 
     let refine = RefineModel { points: &m.points, normals: &m.normals, tree: &model.tree };
-    let (camera_from_centred, icp) = refine_hypotheses(
+    let best = refine_hypotheses(
         &scene.points,
         &refine,
         &scored,
@@ -475,15 +475,16 @@ pub fn register(
         model.diameter_m,
         IcpStarts { coarse: params.icp_starts, fine: params.fine_starts },
     )
+    .into_iter()
+    .next()
     .ok_or(PacError::NoHypothesis)?;
-    let inliers_final = model.tree.count_within(&scene.points, &camera_from_centred.inverse(), thr);
-    let camera_from_model =
-        camera_from_centred * Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
+    let to_model = Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
+    let inliers_final = model.tree.count_within(&scene.points, &best.camera_from_centred.inverse(), thr);
     Ok(PacResult {
-        camera_from_model,
+        camera_from_model: best.camera_from_centred * to_model,
         inliers: inliers_final,
         inlier_fraction: inliers_final as f64 / scene.points.len() as f64,
-        icp,
+        icp: best.icp,
     })
 }
 
@@ -567,6 +568,11 @@ pub struct IcpStarts {
 /// metres; `voxel_m` the fine voxel, `inlier_m` the inlier distance. Shared
 /// by the handcrafted and the learned backend. `None`: no usable model
 /// surface or no hypothesis.
+///
+/// Every refined start comes back, best agreement first (the first of equal
+/// ones in start order): the winner, then the runners-up that a check with
+/// more evidence than the segment's points (the whole depth frame, its free
+/// space) may prefer.
 pub fn refine_hypotheses(
     scene_points: &[Point3<f64>],
     model: &RefineModel<'_>,
@@ -575,10 +581,10 @@ pub fn refine_hypotheses(
     inlier_m: f64,
     diameter_m: f64,
     starts: IcpStarts,
-) -> Option<(Rigid3, Option<IcpReport>)> {
+) -> Vec<Refined> {
     let IcpStarts { coarse: icp_starts, fine: fine_starts } = starts;
     let thr = inlier_m;
-    let target = PlaneTarget::new(model.points, model.normals).ok()?;
+    let Ok(target) = PlaneTarget::new(model.points, model.normals) else { return Vec::new() };
     let icp_params = IcpParams { max_correspondence_m: 3.0 * thr, ..IcpParams::for_diameter(diameter_m) };
     let icp_coarse = IcpParams {
         max_correspondence_m: 0.15 * diameter_m,
@@ -635,19 +641,30 @@ pub fn refine_hypotheses(
     order.sort_by(|&i, &j| coarse[j].1.total_cmp(&coarse[i].1).then(i.cmp(&j)));
     order.truncate(fine_starts.max(1));
     order.sort_unstable();
-    let mut best: Option<(Rigid3, f64, Option<IcpReport>)> = None;
-    for i in order {
-        let c = coarse[i].0;
-        let (pose, report) = match icp_point_to_plane(scene_points, &target, &c, &icp_params) {
-            Ok(r) => (r.target_from_source.inverse(), Some(r)),
-            Err(_) => (c.inverse(), None),
-        };
-        let a = agreement(&pose);
-        if best.as_ref().is_none_or(|b| a > b.1) {
-            best = Some((pose, a, report));
-        }
-    }
-    best.map(|(pose, _, report)| (pose, report))
+    let mut refined: Vec<Refined> = order
+        .into_iter()
+        .map(|i| {
+            let c = coarse[i].0;
+            let (camera_from_centred, icp) = match icp_point_to_plane(scene_points, &target, &c, &icp_params) {
+                Ok(r) => (r.target_from_source.inverse(), Some(r)),
+                Err(_) => (c.inverse(), None),
+            };
+            Refined { camera_from_centred, agreement: agreement(&camera_from_centred), icp }
+        })
+        .collect();
+    // Stable: of equal agreements the earlier start stays first.
+    refined.sort_by(|a, b| b.agreement.total_cmp(&a.agreement));
+    refined
+}
+
+/// One start refined by [`refine_hypotheses`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refined {
+    pub camera_from_centred: Rigid3,
+    /// Share of scene points on the model × share of camera-facing model
+    /// points with a scene point near them.
+    pub agreement: f64,
+    pub icp: Option<IcpReport>,
 }
 
 #[cfg(test)]
