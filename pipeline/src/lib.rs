@@ -19,7 +19,7 @@
 //! | [`params`] | every tunable, documented, with defaults; TOML-overridable |
 //! | [`part`] | a part ready for registration; the backend chosen once at load |
 //! | [`frame`] | bin localisation and segmentation of one frame |
-//! | [`passes`] | the two registration passes, near-symmetric twins, verification |
+//! | [`passes`] | the two registration passes, near-symmetric twins, verification, the search around a failed pose |
 //! | [`pick`] | one frame to one pick: candidates → grasp in the base frame, or NoPick |
 //! | [`first`] | the pick-first cycle: segments by pickability, stop at the rank bound |
 //! | [`recall`] | reuse across cycles: the last cycle's poses, re-verified on the new depth |

@@ -189,6 +189,14 @@ pub struct Verify {
     pub rescue_starts: usize,
     /// …and the fine pass, for those agreeing best after the coarse one.
     pub rescue_fine: usize,
+    /// A pose found by that search scores its verification times this: of
+    /// many turns one may fit by chance (on the dev suite 35 of 41 searched
+    /// poses verifying at 0.4 or better were right, far from what a pick
+    /// needs),
+    /// so a searched pose counts as an estimate (AR, the second pass), ranks
+    /// below a registered one, and is picked (`pick.min_score` 0.2) only
+    /// when it verifies at 0.8 or better.
+    pub rescue_discount: f64,
 }
 
 impl Default for Verify {
@@ -201,6 +209,7 @@ impl Default for Verify {
             rescue_below: 0.3,
             rescue_starts: 14,
             rescue_fine: 4,
+            rescue_discount: 0.25,
         }
     }
 }

@@ -126,7 +126,8 @@ pub fn register_pixels(
 /// by quarter and half turns about the part's principal axes. The turns are
 /// ranked by a loose verification (the turned pose is not settled yet),
 /// the best `verify.rescue_starts` settled by ICP on the segment's points
-/// and verified; the best of those replaces `found` when it scores higher.
+/// and verified; the best of those, its score times
+/// `verify.rescue_discount`, replaces `found` when it scores higher.
 pub fn rescue(
     df: &DepthFrame,
     points: &[Point3<f64>],
@@ -175,6 +176,9 @@ pub fn rescue(
         let p = r.camera_from_centred;
         let share = model.tree.count_within(&probe, &p.inverse(), inlier_m) as f64 / probe.len().max(1) as f64;
         let score = verify_pose(df, &model.points, &model.normals, &p, tol).score * share.sqrt();
+        // A pose found among many turns is more likely a wrong one that
+        // happens to fit: it ranks, and is picked, only with a margin.
+        let score = score * params.verify.rescue_discount;
         if score > best.1 {
             best = (p, score);
         }
@@ -557,7 +561,9 @@ mod tests {
             assert!(!close(&kept, &truth, 10.0, 5.0), "the wrong pose is the registrar's answer");
             let (found, score) = register_pixels(&df, &pixels, &model, &params).expect("a pose");
             assert!(close(&found, &truth, 3.0, 2.0), "searched back: {found:?}");
-            assert!(score > low && score >= params.verify.rescue_below, "{low} → {score}");
+            assert!(score > low, "{low} → {score}");
+            // Found by a search, it scores at most the discount.
+            assert!(score <= params.verify.rescue_discount, "{score}");
         }
         // A right pose is not searched around.
         model.registrar = Box::new(Answers(truth));
