@@ -192,10 +192,9 @@ pub struct Verify {
     /// A pose found by that search scores its verification times this: of
     /// many turns one may fit by chance (on the dev suite 35 of 41 searched
     /// poses verifying at 0.4 or better were right, far from what a pick
-    /// needs),
-    /// so a searched pose counts as an estimate (AR, the second pass), ranks
-    /// below a registered one, and is picked (`pick.min_score` 0.2) only
-    /// when it verifies at 0.8 or better.
+    /// needs), so a searched pose counts as an estimate (AR, the second
+    /// pass), ranks below a registered one, and is picked (`pick.min_score`
+    /// 0.2) only when it verifies at 0.8 or better.
     pub rescue_discount: f64,
 }
 

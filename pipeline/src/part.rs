@@ -216,16 +216,11 @@ impl PartModel {
     }
 }
 
-/// Centroid and principal axes (eigenvectors of the covariance, columns) of
-/// `points`.
+/// Centroid and principal axes (eigenvectors of the covariance,
+/// columns) of `points`.
 fn principal_frame(points: &[Point3<f64>]) -> (Point3<f64>, Matrix3<f64>) {
-    let n = points.len().max(1) as f64;
-    let c = points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
-    let cov = points.iter().fold(Matrix3::zeros(), |m, p| {
-        let d = p.coords - c;
-        m + d * d.transpose()
-    }) / n;
-    (Point3::from(c), cov.symmetric_eigen().eigenvectors)
+    let (centroid, scatter, n) = zerobp_core::geometry::cloud::scatter(points.iter());
+    (centroid, (scatter / n.max(1) as f64).symmetric_eigen().eigenvectors)
 }
 
 /// The rotations of `mesh` that pass one of the loose symmetry tests of

@@ -16,6 +16,7 @@ use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
 use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing};
 use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
 use zerobp_core::registration::pac::{IcpStarts, RefineModel, refine_hypotheses};
@@ -141,13 +142,8 @@ pub fn rescue(
     let inlier_m = 1.5 * voxel;
     let pose = found.0;
     let c_cam = pose * model.centroid;
-    // Turns about the centroid, as camera_from_model poses.
-    let about_camera = |axis: Vector3<f64>, angle: f64| {
-        let r = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
-        Rigid3::from_parts(nalgebra::Translation3::from(c_cam.coords), r)
-            * Rigid3::translation(-c_cam.x, -c_cam.y, -c_cam.z)
-            * pose
-    };
+    // Turns about the centroid (camera frame), as camera_from_model poses.
+    let about_camera = |axis: Vector3<f64>, angle: f64| rotation_about(&axis, &c_cam, angle) * pose;
     let mut starts: Vec<Rigid3> =
         [1, -1, 2, -2, 6].iter().map(|&k| about_camera(c_cam.coords, k as f64 * std::f64::consts::PI / 6.0)).collect();
     for a in 0..3 {
@@ -543,13 +539,7 @@ mod tests {
         let (df, owner) = render(&[(&mesh, truth)]);
         let pixels: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] == 1).map(|i| i as u32).collect();
         let c = truth * model.centroid;
-        let about = |axis: Vector3<f64>, angle: f64| {
-            Rigid3::from_parts(
-                Translation3::from(c.coords),
-                UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle),
-            ) * Rigid3::translation(-c.x, -c.y, -c.z)
-                * truth
-        };
+        let about = |axis: Vector3<f64>, angle: f64| rotation_about(&axis, &c, angle) * truth;
         // Turned in the image plane; flipped over about a principal axis.
         let axis = truth.rotation * model.principal_axes.column(0).into_owned();
         let params = PipelineParams::default();

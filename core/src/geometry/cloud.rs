@@ -88,20 +88,9 @@ pub fn normals_pca(points: &[Point3<f64>], k: usize, viewpoint: &Point3<f64>) ->
 /// Direction of least variance of a point set, or `None` when it has fewer
 /// than 3 points or no spread at all.
 pub fn pca_normal<'a>(points: impl Iterator<Item = &'a Point3<f64>> + Clone) -> Option<Vector3<f64>> {
-    let mut n = 0usize;
-    let mut mean = Vector3::zeros();
-    for p in points.clone() {
-        mean += p.coords;
-        n += 1;
-    }
+    let (_, cov, n) = scatter(points);
     if n < 3 {
         return None;
-    }
-    mean /= n as f64;
-    let mut cov = Matrix3::zeros();
-    for p in points {
-        let d = p.coords - mean;
-        cov += d * d.transpose();
     }
     if cov.trace() <= f64::EPSILON * 1e-6 {
         return None;
@@ -115,6 +104,24 @@ pub fn pca_normal<'a>(points: impl Iterator<Item = &'a Point3<f64>> + Clone) -> 
         }
     }
     eig.eigenvectors.column(best).into_owned().try_normalize(0.0)
+}
+
+/// The mean of `points`, their scatter matrix about it (Σ ddᵀ, not divided
+/// by the count: its eigenvectors are the principal axes) and their count.
+pub fn scatter<'a>(points: impl Iterator<Item = &'a Point3<f64>> + Clone) -> (Point3<f64>, Matrix3<f64>, usize) {
+    let mut n = 0usize;
+    let mut mean = Vector3::zeros();
+    for p in points.clone() {
+        mean += p.coords;
+        n += 1;
+    }
+    mean /= n.max(1) as f64;
+    let mut cov = Matrix3::zeros();
+    for p in points {
+        let d = p.coords - mean;
+        cov += d * d.transpose();
+    }
+    (Point3::from(mean), cov, n)
 }
 
 /// Farthest-point sampling: `count` indices into `points`, starting at

@@ -566,13 +566,12 @@ pub struct IcpStarts {
 /// pass with wide correspondences, then the robust pass; the refined pose
 /// with the best two-sided agreement wins. `scene_points`: camera frame,
 /// metres; `voxel_m` the fine voxel, `inlier_m` the inlier distance. Shared
-/// by the handcrafted and the learned backend. `None`: no usable model
-/// surface or no hypothesis.
+/// by the handcrafted and the learned backend, and by the pipeline's search
+/// around a failed pose, which judges the refined starts against the frame.
 ///
-/// Every refined start comes back, best agreement first (the first of equal
-/// ones in start order): the winner, then the runners-up that a check with
-/// more evidence than the segment's points (the whole depth frame, its free
-/// space) may prefer.
+/// Every start of the fine pass comes back, best agreement first (the first
+/// of equal ones in start order); empty when the model surface is unusable
+/// or there is no hypothesis.
 pub fn refine_hypotheses(
     scene_points: &[Point3<f64>],
     model: &RefineModel<'_>,
