@@ -15,6 +15,7 @@
 //! | 3 | daemon → PLC | Ack: `seq u32 · version u8` |
 //! | 4 | daemon → PLC | Result segment: `tag u8 · index u8 · count u8 · 5 payload bytes` |
 //! | 5 | daemon → PLC | Fault segment: as Result |
+//! | 6 | PLC → daemon | TriggerAt segment: as Result |
 //! | 8 | both | CAN FD: `length u8 · payload` (any message), padded to a valid FD size |
 //!
 //! `tag` is the low byte of the trigger's seq: segments of another transfer
@@ -55,6 +56,8 @@ pub enum CanError {
     Payload(#[from] FrameError),
     #[error("a {kind} frame is not valid in this direction")]
     Direction { kind: &'static str },
+    #[error("{kind} segments assembled into another message: {found}")]
+    Mismatch { kind: &'static str, found: String },
 }
 
 /// Which end of the link this codec serves: it encodes what this end sends
@@ -134,6 +137,7 @@ impl CanCodec {
                 single(3, d)
             }
             Message::Result(r) => self.segments(4, r.seq as u8, &encode_payload(msg)),
+            Message::TriggerAt { seq, .. } => self.segments(6, *seq as u8, &encode_payload(msg)),
             Message::Fault { seq, code, text } => {
                 let msg = Message::Fault { seq: *seq, code: *code, text: cut_text(text, MAX_TEXT_LEN) };
                 self.segments(5, *seq as u8, &encode_payload(&msg))
@@ -157,17 +161,17 @@ impl CanCodec {
     /// Takes one received frame: `Ok(Some)` for a complete message,
     /// `Ok(None)` for a segment that needs more, `Err` for a dropped frame.
     pub fn push(&mut self, f: &CanFrame) -> Result<Option<Message>, CanError> {
-        let off = f.id.checked_sub(self.base).filter(|o| *o <= 8 && *o != 6 && *o != 7);
+        let off = f.id.checked_sub(self.base).filter(|o| *o <= 8 && *o != 7);
         let Some(off) = off else { return Err(CanError::ForeignId { id: f.id, base: self.base }) };
         let need = |n: usize| {
             if f.data.len() < n { Err(CanError::Length { id: f.id, len: f.data.len(), needed: n }) } else { Ok(()) }
         };
         let version = |v: u8| if v == PROTOCOL_VERSION { Ok(()) } else { Err(CanError::Version { found: v }) };
         let u32_at = |i: usize| u32::from_le_bytes([f.data[i], f.data[i + 1], f.data[i + 2], f.data[i + 3]]);
-        let from_plc = matches!(off, 0 | 1);
+        let from_plc = matches!(off, 0 | 1 | 6);
         if off != 8 && from_plc != (self.end == End::Daemon) {
             return Err(CanError::Direction {
-                kind: ["trigger", "heartbeat", "heartbeat", "ack", "result", "fault"][off as usize],
+                kind: ["trigger", "heartbeat", "heartbeat", "ack", "result", "fault", "trigger-at"][off as usize],
             });
         }
         match off {
@@ -186,7 +190,7 @@ impl CanCodec {
                 version(f.data[4])?;
                 Ok(Some(Message::Ack { seq: u32_at(0) }))
             }
-            4 | 5 => self.push_segment(f),
+            4..=6 => self.push_segment(f),
             _ => {
                 need(1)?;
                 let n = f.data[0] as usize;
@@ -202,6 +206,7 @@ impl CanCodec {
     fn accept(&self, m: Message) -> Result<Option<Message>, CanError> {
         let (kind, from_plc) = match &m {
             Message::Trigger { .. } => ("trigger", true),
+            Message::TriggerAt { .. } => ("trigger-at", true),
             Message::Heartbeat { .. } => return Ok(Some(m)),
             Message::Result(_) => ("result", false),
             Message::Fault { .. } => ("fault", false),
@@ -244,7 +249,17 @@ impl CanCodec {
         }
         let bytes = std::mem::take(&mut p.bytes);
         self.partial = None;
-        self.accept(decode_payload(&bytes)?)
+        let m = self.accept(decode_payload(&bytes)?)?;
+        // Each segment identifier carries one kind of message.
+        let (kind, expected) = match (&m, f.id - self.base) {
+            (Some(Message::Result(_)), 4) | (Some(Message::Fault { .. }), 5) | (Some(Message::TriggerAt { .. }), 6) => {
+                return Ok(m);
+            }
+            (_, 4) => ("result", m),
+            (_, 5) => ("fault", m),
+            (_, _) => ("trigger-at", m),
+        };
+        Err(CanError::Mismatch { kind, found: format!("{expected:?}") })
     }
 }
 
@@ -266,6 +281,11 @@ mod tests {
         })
     }
 
+    fn trigger_at(seq: u32) -> Message {
+        let flange = PoseMm { x_mm: 350.0, y_mm: -12.5, z_mm: 640.0, qw: 0.0, qx: 1.0, qy: 0.0, qz: 0.0 };
+        Message::TriggerAt { seq, part_id: 4, flange }
+    }
+
     fn exchange(fd: bool) {
         let plc = CanCodec::new(DEFAULT_BASE_ID, fd, End::Plc);
         let daemon_tx = CanCodec::new(DEFAULT_BASE_ID, fd, End::Daemon);
@@ -277,6 +297,14 @@ mod tests {
             assert!(frames.iter().all(|f| f.data.len() <= if fd { 64 } else { 8 }));
             assert_eq!(daemon_rx.push(&frames[0]), Ok(Some(m)));
         }
+        // The eye-in-hand trigger: 40 payload bytes, 8 segments on classic CAN.
+        let at = trigger_at(78);
+        let frames = plc.encode(&at);
+        assert_eq!(frames.len(), if fd { 1 } else { 8 });
+        assert!(frames.iter().all(|f| f.data.len() <= if fd { 64 } else { 8 } && f.fd == fd));
+        assert!(fd || frames.iter().all(|f| f.id == DEFAULT_BASE_ID + 6));
+        let got: Vec<_> = frames.iter().map(|f| daemon_rx.push(f)).collect();
+        assert_eq!(got.last(), Some(&Ok(Some(at))), "fd {fd}");
         for m in [
             result(77),
             Message::Ack { seq: 77 },
@@ -320,6 +348,28 @@ mod tests {
         let next = tx.encode(&result(2));
         let last = next.iter().map(|f| rx.push(f)).last();
         assert_eq!(last, Some(Ok(Some(result(2)))));
+    }
+
+    #[test]
+    fn segments_of_one_kind_never_deliver_another() {
+        // A Result payload sent as TriggerAt segments (a confused PLC
+        // stack) is refused, and so is a Trigger payload there.
+        let daemon = CanCodec::new(0x300, false, End::Daemon);
+        let plc = CanCodec::new(0x300, false, End::Plc);
+        let mut rx = CanCodec::new(0x300, false, End::Daemon);
+        let as_trigger_at = |frames: Vec<CanFrame>| -> Vec<CanFrame> {
+            frames.into_iter().map(|f| CanFrame { id: 0x306, ..f }).collect()
+        };
+        let fake = as_trigger_at(daemon.encode(&result(1)));
+        let last = fake.iter().map(|f| rx.push(f)).last();
+        assert_eq!(last, Some(Err(CanError::Direction { kind: "result" })));
+        let payload = encode_payload(&Message::Trigger { seq: 2, part_id: 1 });
+        let last = plc.segments(6, 2, &payload).iter().map(|f| rx.push(f)).last();
+        assert!(matches!(last, Some(Err(CanError::Mismatch { kind: "trigger-at", .. }))), "{last:?}");
+        // The daemon never accepts TriggerAt segments at its own end's offsets.
+        let mut plc_rx = CanCodec::new(0x300, false, End::Plc);
+        let f = &plc.encode(&trigger_at(3))[0];
+        assert_eq!(plc_rx.push(f), Err(CanError::Direction { kind: "trigger-at" }));
     }
 
     #[test]

@@ -71,6 +71,18 @@ pub enum Message {
         #[serde(with = "postcard::fixint::le")]
         seq: u32,
     },
+    /// PLC → daemon: a [`Message::Trigger`] that also carries where the
+    /// robot's flange is while the camera captures (robot base frame), for
+    /// a camera on the robot (eye-in-hand). Appended to version 1: a plain
+    /// Trigger keeps its layout, so PLCs that never send this work as before.
+    TriggerAt {
+        #[serde(with = "postcard::fixint::le")]
+        seq: u32,
+        #[serde(with = "postcard::fixint::le")]
+        part_id: u16,
+        /// `base_from_flange` at capture: mm and a unit quaternion.
+        flange: PoseMm,
+    },
 }
 
 /// The answer to one trigger.
@@ -204,10 +216,23 @@ pub fn cut_text(text: &str, max: usize) -> String {
 }
 
 impl Message {
+    /// A trigger's seq, part id and (for [`Message::TriggerAt`]) flange
+    /// pose; `None` for every other message.
+    pub fn trigger(&self) -> Option<(u32, u16, Option<PoseMm>)> {
+        match self {
+            Message::Trigger { seq, part_id } => Some((*seq, *part_id, None)),
+            Message::TriggerAt { seq, part_id, flange } => Some((*seq, *part_id, Some(*flange))),
+            _ => None,
+        }
+    }
+
     /// The trigger sequence number this message answers or carries, if any.
     pub fn seq(&self) -> Option<u32> {
         match self {
-            Message::Trigger { seq, .. } | Message::Fault { seq, .. } | Message::Ack { seq } => Some(*seq),
+            Message::Trigger { seq, .. }
+            | Message::TriggerAt { seq, .. }
+            | Message::Fault { seq, .. }
+            | Message::Ack { seq } => Some(*seq),
             Message::Result(r) => Some(r.seq),
             Message::Heartbeat { .. } => None,
         }

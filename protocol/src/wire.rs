@@ -214,6 +214,11 @@ mod tests {
             Message::Heartbeat { counter: 0xDEAD_BEEF },
             Message::Fault { seq: 0, code: FaultCode::Camera, text: "capture timed out".into() },
             Message::Ack { seq: u32::MAX },
+            Message::TriggerAt {
+                seq: 8,
+                part_id: 7,
+                flange: PoseMm { x_mm: 350.0, y_mm: -12.5, z_mm: 640.0, qw: 0.0, qx: 1.0, qy: 0.0, qz: 0.0 },
+            },
         ]
     }
 
@@ -224,7 +229,7 @@ mod tests {
             let got = dec.push(&encode_frame(&m));
             assert_eq!(got, vec![Ok(m)]);
         }
-        assert_eq!(dec.stats().frames_ok, 6);
+        assert_eq!(dec.stats().frames_ok, 7);
         assert_eq!(dec.stats().dropped(), 0);
     }
 
@@ -257,6 +262,13 @@ mod tests {
             cycle_ms: 0,
         }));
         assert_eq!(&p[8..11], &[2, 2, 0], "Fault, Timeout, no grasp");
+        // TriggerAt: type 5, seq, part, then the flange pose as 7 f32.
+        let flange = PoseMm { x_mm: 350.0, y_mm: -12.5, z_mm: 640.0, qw: 0.0, qx: 1.0, qy: 0.0, qz: 0.0 };
+        let p = encode_payload(&Message::TriggerAt { seq: 0x0102_0304, part_id: 0x0506, flange });
+        assert_eq!(&p[..8], &[1, 5, 4, 3, 2, 1, 6, 5]);
+        assert_eq!(&p[8..12], &350.0f32.to_le_bytes());
+        assert_eq!(&p[32..36], &0.0f32.to_le_bytes(), "qz last");
+        assert_eq!(p.len(), 1 + 1 + 4 + 2 + 28 + 4);
         // The CRC is zlib's CRC-32.
         assert_eq!(crc32fast::hash(b"123456789"), 0xCBF4_3926);
     }
