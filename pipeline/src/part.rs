@@ -259,7 +259,7 @@ pub struct PickablePart {
 }
 
 /// How grasps are chosen.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PickSettings {
     pub params: PickParams,
     /// Candidates scoring below this are never picked.

@@ -33,7 +33,7 @@ use crate::part::PartModel;
 use crate::passes::explained;
 
 /// One pose a cycle kept.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Remembered {
     pub camera_from_model: Rigid3,
     /// Its score in that cycle.
@@ -45,8 +45,9 @@ pub struct Remembered {
     pub pixels: Vec<u32>,
 }
 
-/// What a cycle leaves the next one: its depth and its kept poses.
-#[derive(Debug, Clone, PartialEq)]
+/// What a cycle leaves the next one: its depth and its kept poses
+/// (serialisable, so a recorded cycle can be replayed with what it reused).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Recall {
     intrinsics: Intrinsics,
     depth_m: Vec<f32>,

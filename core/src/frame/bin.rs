@@ -32,6 +32,12 @@ pub struct BinBox {
 pub enum BinPrior {
     /// Calibrated at installation: trust it.
     Calibrated(BinBox),
+    /// Configured for a fixed cell: used as calibrated, but every frame's
+    /// floor and walls are checked against it first ([`check_bin`]); a
+    /// frame whose surfaces lie more than `tolerance_m` behind where the
+    /// box puts them (a moved or missing bin) is
+    /// [`BinError::NotWhereConfigured`].
+    Configured { bin: BinBox, tolerance_m: f64 },
     /// Detect the floor and inner rectangle in every frame.
     Detect,
 }
@@ -79,6 +85,224 @@ pub enum BinError {
     NoFloor(PlaneError),
     #[error("the visible floor covers only {found} sampled points, at least {required} needed to outline the bin")]
     FloorTooSmall { found: usize, required: usize },
+    #[error("the bin is not where [bin.box] puts it: {0}")]
+    NotWhereConfigured(BinCheck),
+}
+
+/// One of the configured box's inner surfaces, as [`check_bin`] saw it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct SurfaceCheck {
+    /// Sampled pixels whose measured point lies on the surface (within the
+    /// tolerance).
+    pub on: usize,
+    /// Sampled pixels that see past it: the surface is not there.
+    pub behind: usize,
+}
+
+impl SurfaceCheck {
+    fn decided(&self) -> usize {
+        self.on + self.behind
+    }
+    fn behind_share(&self) -> f64 {
+        self.behind as f64 / self.decided().max(1) as f64
+    }
+}
+
+/// The frame's floor and walls against a configured box: the floor and
+/// the walls at −x, +x, −y, +y of the bin frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BinCheck {
+    pub floor: SurfaceCheck,
+    pub walls: [SurfaceCheck; 4],
+    pub tolerance_m: f64,
+    /// Where the box is not in place: the shift in its own floor plane (x,
+    /// y of the bin frame, metres) that puts it in place, when one within
+    /// [`SHIFT_SEARCH_M`] does.
+    pub shift_m: Option<[f64; 2]>,
+}
+
+/// A surface needs this many decided samples to be judged.
+const MIN_DECIDED: usize = 20;
+/// A surface with more than this share of its decided samples behind it
+/// is not where configured (in place, only noise and dropouts see past it).
+const MAX_BEHIND: f64 = 0.2;
+/// How far a moved bin is looked for, in its floor plane.
+pub const SHIFT_SEARCH_M: f64 = 0.06;
+
+impl BinCheck {
+    const NAMES: [&'static str; 5] = ["floor", "wall -x", "wall +x", "wall -y", "wall +y"];
+
+    fn surfaces(&self) -> [&SurfaceCheck; 5] {
+        [&self.floor, &self.walls[0], &self.walls[1], &self.walls[2], &self.walls[3]]
+    }
+
+    /// Whether the bin is where configured: none of the surfaces seen well
+    /// enough to judge is missing. A frame that shows none of them (a bin
+    /// filled over its walls, or covered) cannot be judged and passes: its
+    /// parts are looked for in the configured box, and a cover gives no
+    /// verified pose.
+    pub fn in_place(&self) -> bool {
+        self.surfaces().iter().filter(|s| s.decided() >= MIN_DECIDED).all(|s| s.behind_share() <= MAX_BEHIND)
+    }
+
+    /// Surfaces seen well enough to judge (0: the frame could not be
+    /// checked against the box).
+    pub fn judged(&self) -> usize {
+        self.surfaces().iter().filter(|s| s.decided() >= MIN_DECIDED).count()
+    }
+
+    /// How far the bin moved in its floor plane, metres, when a shift
+    /// within [`SHIFT_SEARCH_M`] puts it back in place.
+    pub fn moved_m(&self) -> Option<f64> {
+        self.shift_m.map(|[x, y]| x.hypot(y))
+    }
+}
+
+impl std::fmt::Display for BinCheck {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.judged() == 0 {
+            return write!(f, "none of its inner surfaces in view where configured (filled over or covered)");
+        }
+        match self.shift_m {
+            Some([x, y]) => write!(
+                f,
+                "moved about {:.0} mm (x {:+.0} mm, y {:+.0} mm in the bin frame); ",
+                x.hypot(y) * 1e3,
+                x * 1e3,
+                y * 1e3
+            )?,
+            None => write!(
+                f,
+                "not found within {:.0} mm of where configured (gone, moved farther or tilted); ",
+                SHIFT_SEARCH_M * 1e3
+            )?,
+        }
+        let parts: Vec<String> = Self::NAMES
+            .into_iter()
+            .zip(self.surfaces())
+            .filter(|(_, s)| s.decided() >= MIN_DECIDED)
+            .map(|(n, s)| format!("{n} {:.0} % missing", 100.0 * s.behind_share()))
+            .collect();
+        write!(f, "{}", parts.join(", "))
+    }
+}
+
+/// Checks a configured bin box against the frame: each sampled pixel's
+/// ray is followed into the box through its open top to the first inner
+/// surface it meets (floor or wall, away from the corners and edges); the
+/// measured point is on that surface (within `tolerance_m`), behind it
+/// (the surface is not there: the bin moved or is gone) or in front of it
+/// (a part, undecided). A box that is not in place is searched for in its
+/// floor plane (within [`SHIFT_SEARCH_M`]) to say how far it moved.
+pub fn check_bin(frame: &DepthFrame, bin: &BinBox, tolerance_m: f64, params: &BinParams) -> BinCheck {
+    // Twice as dense as the floor fit: the walls are seen edge-on.
+    let stride = (params.stride / 2).max(1) as usize;
+    let mut points = Vec::new();
+    for v in (0..frame.height()).step_by(stride) {
+        for u in (0..frame.width()).step_by(stride) {
+            points.extend(frame.point(u, v));
+        }
+    }
+    let edge = tolerance_m.max(params.wall_margin_m);
+    let (counts, _) = surface_counts(&points, bin, tolerance_m, edge);
+    let mut check =
+        BinCheck { floor: counts[0], walls: [counts[1], counts[2], counts[3], counts[4]], tolerance_m, shift_m: None };
+    if check.in_place() {
+        return check;
+    }
+    // Coarse to fine over shifts in the floor plane, on a quarter of the
+    // samples: the shift whose box the samples fit best.
+    let few: Vec<Point3<f64>> = points.iter().step_by(4).copied().collect();
+    let shifted = |[x, y]: [f64; 2]| BinBox {
+        camera_from_bin: bin.camera_from_bin
+            * Rigid3::from_parts(Vector3::new(x, y, 0.0).into(), UnitQuaternion::identity()),
+        inner_m: bin.inner_m,
+    };
+    let score = |shift: [f64; 2]| surface_counts(&few, &shifted(shift), tolerance_m, edge).1;
+    let mut best = ([0.0, 0.0], score([0.0, 0.0]));
+    for (step, reach, centre) in [(0.01, SHIFT_SEARCH_M, [0.0, 0.0]), (0.002, 0.01, [f64::NAN; 2])] {
+        let c = if centre[0].is_nan() { best.0 } else { centre };
+        let n = (reach / step).round() as i32;
+        for i in -n..=n {
+            for j in -n..=n {
+                let s = [c[0] + i as f64 * step, c[1] + j as f64 * step];
+                let v = score(s);
+                if v > best.1 {
+                    best = (s, v);
+                }
+            }
+        }
+    }
+    let (at, _) = surface_counts(&points, &shifted(best.0), tolerance_m, edge);
+    let moved = BinCheck { floor: at[0], walls: [at[1], at[2], at[3], at[4]], tolerance_m, shift_m: None };
+    if moved.in_place() {
+        check.shift_m = Some(best.0);
+    }
+    check
+}
+
+/// Per inner surface of `bin` (floor, walls −x, +x, −y, +y), the camera
+/// points on it and behind it; rays within `edge` of an edge or corner are
+/// left out. Also the fit: the points on a surface, each weighted by how
+/// close (1 on it, 0 at the tolerance), less the points behind one.
+fn surface_counts(points: &[Point3<f64>], bin: &BinBox, tolerance_m: f64, edge: f64) -> ([SurfaceCheck; 5], f64) {
+    let bin_from_camera = bin.camera_from_bin.inverse();
+    let o = bin_from_camera * Point3::origin();
+    let [ix, iy, iz] = bin.inner_m;
+    let (hx, hy) = (ix / 2.0, iy / 2.0);
+    let mut counts = [SurfaceCheck::default(); 5];
+    let mut fit = 0.0;
+    if o.z <= iz {
+        // The camera below the rim cannot look in through the top.
+        return (counts, fit);
+    }
+    for p in points {
+        let m = bin_from_camera * p;
+        let d = m - o;
+        // Down through the open top; a point over the rim is in front of
+        // every inner surface.
+        if d.z >= 0.0 || m.z > iz + tolerance_m {
+            continue;
+        }
+        let top = o + d * ((iz - o.z) / d.z);
+        if top.x.abs() > hx || top.y.abs() > hy {
+            continue;
+        }
+        // The first inner surface the ray meets, where, and how far the
+        // measured point lies behind it along its inward normal.
+        let mut hit = (0usize, -o.z / d.z, -m.z);
+        for (k, (axis, sign, half)) in
+            [(0, -1.0, hx), (0, 1.0, hx), (1, -1.0, hy), (1, 1.0, hy)].into_iter().enumerate()
+        {
+            let dk = d[axis] * sign;
+            if dk > 0.0 {
+                let t = (half - o[axis] * sign) / dk;
+                if t < hit.1 {
+                    hit = (k + 1, t, m[axis] * sign - half);
+                }
+            }
+        }
+        let (surface, t, behind_by) = hit;
+        let h = o + d * t;
+        let inside = match surface {
+            0 => h.x.abs() < hx - edge && h.y.abs() < hy - edge,
+            1 | 2 => h.y.abs() < hy - edge && h.z > edge && h.z < iz - edge,
+            _ => h.x.abs() < hx - edge && h.z > edge && h.z < iz - edge,
+        };
+        if !inside {
+            continue;
+        }
+        // Perpendicular to the surface, not along the ray: the walls are
+        // seen at grazing angles, where a few mm of play is many along it.
+        if behind_by.abs() <= tolerance_m {
+            counts[surface].on += 1;
+            fit += 1.0 - behind_by.abs() / tolerance_m;
+        } else if behind_by > tolerance_m {
+            counts[surface].behind += 1;
+            fit -= 1.0;
+        }
+    }
+    (counts, fit)
 }
 
 /// The bin found in a frame.
@@ -97,6 +321,13 @@ pub struct BinDetection {
 pub fn localize_bin(frame: &DepthFrame, prior: &BinPrior, params: &BinParams) -> Result<BinDetection, BinError> {
     let (bin, calibrated) = match prior {
         BinPrior::Calibrated(b) => (*b, true),
+        BinPrior::Configured { bin, tolerance_m } => {
+            let check = check_bin(frame, bin, *tolerance_m, params);
+            if !check.in_place() {
+                return Err(BinError::NotWhereConfigured(check));
+            }
+            (*bin, true)
+        }
         BinPrior::Detect => (detect_bin(frame, params)?, false),
     };
     let bin_from_camera = bin.camera_from_bin.inverse();
@@ -419,6 +650,64 @@ mod tests {
             let expected = (0.06 * 300.0 / 0.96) * (0.04 * 300.0 / 0.96);
             assert!((det.roi_pixels as f64 - expected).abs() < 0.2 * expected, "{} vs {expected}", det.roi_pixels);
         }
+    }
+
+    /// The box of [`frame_with`]'s bin at `rot_deg`, moved by `shift_m`
+    /// along its x and turned by `turn_deg` about its z.
+    fn configured(rot_deg: f64, shift_m: f64, turn_deg: f64) -> BinBox {
+        let r = (rot_deg + turn_deg).to_radians();
+        let x = Vector3::new(r.cos(), r.sin(), 0.0);
+        let z = -Vector3::z();
+        let y = z.cross(&x);
+        let rot = Rotation3::from_basis_unchecked(&[x, y, z]);
+        let t = Vector3::new(0.0, 0.0, 1.0)
+            + Vector3::new(rot_deg.to_radians().cos(), rot_deg.to_radians().sin(), 0.0) * shift_m;
+        BinBox {
+            camera_from_bin: Rigid3::from_parts(t.into(), UnitQuaternion::from_rotation_matrix(&rot)),
+            inner_m: [0.3, 0.2, 0.15],
+        }
+    }
+
+    #[test]
+    fn a_configured_bin_in_place_passes_even_when_its_floor_is_covered() {
+        let p = BinParams::default();
+        for (rot, covered) in [(0.0, false), (20.0, false), (20.0, true)] {
+            let (f, _) = frame_with(rot, covered);
+            let c = check_bin(&f, &configured(rot, 0.0, 0.0), 0.01, &p);
+            assert!(c.in_place() && c.shift_m.is_none(), "rot {rot}, covered {covered}: {c}\n{c:?}");
+            let prior = BinPrior::Configured { bin: configured(rot, 0.0, 0.0), tolerance_m: 0.01 };
+            let det = localize_bin(&f, &prior, &p).unwrap_or_else(|e| panic!("{e}"));
+            assert!(det.calibrated && det.roi_pixels > 0);
+        }
+    }
+
+    #[test]
+    fn a_moved_turned_or_missing_bin_is_not_where_configured() {
+        let p = BinParams::default();
+        let (f, _) = frame_with(20.0, false);
+        // Moved 3 cm along its length: the wall it moved away from is 3 cm out.
+        let c = check_bin(&f, &configured(20.0, -0.03, 0.0), 0.01, &p);
+        assert!(!c.in_place(), "{c}");
+        let moved = c.moved_m().unwrap_or_else(|| panic!("not found: {c}"));
+        assert!((moved - 0.03).abs() < 0.004, "{c}");
+        let e = localize_bin(&f, &BinPrior::Configured { bin: configured(20.0, -0.03, 0.0), tolerance_m: 0.01 }, &p)
+            .expect_err("moved");
+        let text = e.to_string();
+        assert!(text.contains("[bin.box]") && text.contains("moved about 3") && text.contains("x +3"), "{text}");
+        // Turned 12° in place: its ends are off by more than the tolerance.
+        let c = check_bin(&f, &configured(20.0, 0.0, 12.0), 0.01, &p);
+        assert!(!c.in_place(), "{c}");
+        // Gone: the table 2 cm under where the floor was, no walls.
+        let k = f.intrinsics;
+        let table = DepthFrame::try_new(k, vec![1.02; 320 * 240]).expect("valid");
+        let c = check_bin(&table, &configured(20.0, 0.0, 0.0), 0.01, &p);
+        assert!(!c.in_place() && c.floor.behind > c.floor.on && c.moved_m().is_none(), "{c}\n{c:?}");
+        assert!(c.to_string().contains("not found within 60 mm"), "{c}");
+        // Covered by a board over the rim (or filled over its walls):
+        // nothing to judge it by, so it is not called moved.
+        let board = DepthFrame::try_new(k, vec![0.8; 320 * 240]).expect("valid");
+        let c = check_bin(&board, &configured(20.0, 0.0, 0.0), 0.01, &p);
+        assert!(c.in_place() && c.judged() == 0 && c.to_string().contains("none of its inner surfaces"), "{c}");
     }
 
     #[test]
