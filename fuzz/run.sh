@@ -9,7 +9,7 @@
 # Inputs come from corpus/<target>/ (committed, read-only here); new finds
 # go to work/<target>/ (ignored by git; minimise them into corpus/ with
 # `cargo fuzz cmin`, see README.md). Crash inputs land in artifacts/<target>/.
-# Built without a sanitizer (the crates forbid unsafe code) but with debug
+# Built without a sanitizer (the fuzzed crates deny unsafe code) but with debug
 # assertions and overflow checks.
 set -euo pipefail
 secs=${1:-60}

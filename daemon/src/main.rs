@@ -8,6 +8,7 @@
 //! file or setting that caused it and what to do about it.
 
 mod cli;
+mod memory;
 mod overlay;
 mod parts;
 mod paths;
@@ -69,6 +70,9 @@ enum Command {
     /// a result CSV must be on a correctly posed part and collision-free in
     /// the ground truth (bin frame as the robot base).
     PickEval(cli::pick_eval::PickEvalArgs),
+    /// Run a cycle the daemon's black box recorded again and check that it
+    /// gives the result the daemon sent.
+    ReplayCycle(cli::replay_cycle::ReplayCycleArgs),
 }
 
 fn init_logging(filter: &str) {
@@ -103,6 +107,7 @@ fn main() -> ExitCode {
         Command::Demo(d) => cli::demo::run(&d),
         Command::Plc(p) => cli::plc::run(&p),
         Command::PickEval(p) => cli::pick_eval::run(&p),
+        Command::ReplayCycle(r) => cli::replay_cycle::run(&r),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

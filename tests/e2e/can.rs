@@ -229,7 +229,7 @@ fn vcan_check() {
                 }
                 Ok(None) => {}
                 // FD: the PLC's triggers share base + 8 and are refused here.
-                Err(CanError::Direction { kind: "trigger" }) if fd => {}
+                Err(CanError::Direction { kind: "trigger" | "trigger-at" }) if fd => {}
                 Err(e) => panic!("{mode}: undecodable frame {f:?}: {e}"),
             }
         }
@@ -286,6 +286,16 @@ fn vcan_check() {
         assert!(log[down..].contains("link up"), "{mode}: the link did not come back up:\n{log}");
         let (after, _) = plc_lines(&w.join(format!("{mode}-plc-after.jsonl")));
         assert_eq!(after.first().and_then(|l| l["seq"].as_i64()), Some(100), "{mode}: after re-open: {after:?}");
+        let (at, _) = plc_lines(&w.join(format!("{mode}-plc-at.jsonl")));
+        let at = at.first().unwrap_or_else(|| panic!("{mode}: no line for the TriggerAt seq 200"));
+        assert!(
+            at["seq"] == 200 && at["acked"] == true && at["status"].as_str().is_some_and(|s| s != "no reply"),
+            "{mode}: {at}"
+        );
+        if !fd {
+            let segments = frames.iter().filter(|(_, f)| f.id == 0x306).count();
+            assert_eq!(segments, 8, "classic: the TriggerAt is 8 segments at 0x306");
+        }
         let why = log[down..].lines().next().unwrap_or_default();
         report.push(format!(
             "PASS: {mode}: 1 frame dropped (the short one), re-opened and answered seq 100 after: {why}"

@@ -1,5 +1,6 @@
 //! End-to-end tests of the `zerobp` binary: what an integrator types.
 
+mod blackbox;
 mod calibrate;
 mod can;
 mod closed_loop;
@@ -9,6 +10,7 @@ mod eval;
 mod faults;
 mod field;
 mod pick_eval;
+mod robot_frames;
 mod segment;
 mod synth;
 mod systemd;

@@ -183,6 +183,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         corrupt_permille: 0,
         retries: 0,
         json: false,
+        flange: None,
     };
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let (lines, summary) = rt.block_on(async {

@@ -53,6 +53,11 @@ pub struct EstimateArgs {
     /// Use the bin box the dataset records instead of detecting it.
     #[arg(long)]
     calibrated_bin: bool,
+    /// With --calibrated-bin: check each frame's floor and walls against the
+    /// recorded box first, as the daemon does a configured `[bin.box]`, with
+    /// this tolerance (mm); a frame that fails is a NoPick(BinNotFound).
+    #[arg(long, requires = "calibrated_bin", value_name = "MM")]
+    check_bin: Option<f64>,
     /// Switch off the position-aware reweighting (the paper's ablation).
     #[arg(long)]
     no_position_aware: bool,
@@ -325,8 +330,11 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
                 slot.insert(part_from_mesh(&model_path(root, id), &params, learned.as_ref())?);
             }
         }
-        let prior =
-            if a.calibrated_bin { BinPrior::Calibrated(recorded_bin(root, &a.split, f)?) } else { BinPrior::Detect };
+        let prior = match (a.calibrated_bin, a.check_bin) {
+            (true, Some(mm)) => BinPrior::Configured { bin: recorded_bin(root, &a.split, f)?, tolerance_m: mm / 1e3 },
+            (true, None) => BinPrior::Calibrated(recorded_bin(root, &a.split, f)?),
+            (false, _) => BinPrior::Detect,
+        };
         let t = Instant::now();
         let mut frame_estimates: Vec<(u32, Rigid3, f64)> = Vec::new();
         let mut depth_for_overlay: Option<DepthFrame> = None;

@@ -13,5 +13,6 @@ pub mod estimate;
 pub mod eval;
 pub mod pick_eval;
 pub mod plc;
+pub mod replay_cycle;
 pub mod segment;
 pub mod synth;

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Args;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use zerobp_protocol::{FrameDecoder, Message, PickResult, Status, encode_frame};
+use zerobp_protocol::{FrameDecoder, Message, PickResult, PoseMm, Status, encode_frame};
 
 use crate::serve::link::Port;
 
@@ -75,6 +75,21 @@ pub struct SessionArgs {
     /// One JSON object per line instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Send each trigger as TriggerAt with this flange pose (robot base
+    /// frame, eye-in-hand): "x_mm,y_mm,z_mm,qw,qx,qy,qz".
+    #[arg(long, value_parser = parse_flange, allow_hyphen_values = true)]
+    pub flange: Option<PoseMm>,
+}
+
+fn parse_flange(s: &str) -> std::result::Result<PoseMm, String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("'{x}': {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    let [x_mm, y_mm, z_mm, qw, qx, qy, qz] = v[..] else {
+        return Err(format!("'{s}': give 7 numbers x_mm,y_mm,z_mm,qw,qx,qy,qz, got {}", v.len()));
+    };
+    Ok(PoseMm { x_mm, y_mm, z_mm, qw, qx, qy, qz })
 }
 
 /// What happened to one trigger.
@@ -205,6 +220,10 @@ pub async fn session(
         }
         f
     };
+    let trigger = |seq: u32| match a.flange {
+        Some(flange) => Message::TriggerAt { seq, part_id: a.part, flange },
+        None => Message::Trigger { seq, part_id: a.part },
+    };
     loop {
         let now = tokio::time::Instant::now();
         if pending.is_none() {
@@ -218,7 +237,7 @@ pub async fn session(
                 if let Some(n) = &noise {
                     port.write_all(n).await.context("writing noise")?;
                 }
-                let f = frame_of(&Message::Trigger { seq, part_id: a.part }, &mut sum);
+                let f = frame_of(&trigger(seq), &mut sum);
                 port.write_all(&f).await.context("sending trigger")?;
                 port.flush().await?;
                 sum.sent += 1;
@@ -275,7 +294,7 @@ pub async fn session(
                     // No result: send the same trigger again.
                     retries_left -= 1;
                     sum.retries_used += 1;
-                    let f = frame_of(&Message::Trigger { seq: *s, part_id: a.part }, &mut sum);
+                    let f = frame_of(&trigger(*s), &mut sum);
                     port.write_all(&f).await.context("re-sending trigger")?;
                     port.flush().await?;
                     *deadline = tokio::time::Instant::now() + Duration::from_millis(a.timeout_ms);

@@ -49,7 +49,7 @@ const SEND_STALL: Duration = Duration::from_secs(1);
 
 /// Identifier offsets each end receives (`base_id + offset`, see
 /// docs/protocol.md): what the other end sends.
-const DAEMON_RECEIVES: [u16; 3] = [0, 1, 8];
+const DAEMON_RECEIVES: [u16; 4] = [0, 1, 6, 8];
 const PLC_RECEIVES: [u16; 5] = [2, 3, 4, 5, 8];
 
 /// Largest base identifier: base + 8 must stay an 11-bit identifier.
@@ -589,6 +589,19 @@ mod tests {
             e => panic!("expected the short frame dropped, got {e:?}"),
         }
         assert!(matches!(next(&mut l).await, LinkEvent::Message(Message::Trigger { seq: 7, part_id: 1 })));
+        // The eye-in-hand trigger comes in segments (offset 6, which the
+        // kernel filter of the daemon's end lets through).
+        assert!(DAEMON_RECEIVES.contains(&6));
+        let flange = PoseMm { x_mm: 1.0, y_mm: 2.0, z_mm: 3.0, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0 };
+        let at = Message::TriggerAt { seq: 8, part_id: 1, flange };
+        for f in plc.encode(&at) {
+            assert_eq!(f.id, DEFAULT_BASE_ID + 6);
+            peer.to_link.send(f).unwrap_or_else(|e| panic!("{e}"));
+        }
+        match next(&mut l).await {
+            LinkEvent::Message(m) => assert_eq!(m, at),
+            e => panic!("expected the TriggerAt, got {e:?}"),
+        }
 
         let mut rx = CanCodec::new(DEFAULT_BASE_ID, false, End::Plc);
         send_to(&l, Message::Ack { seq: 7 }, 2000);

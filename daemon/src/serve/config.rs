@@ -191,17 +191,36 @@ pub struct StoreConfig {
 #[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
-    /// Hand-eye result (`zerobp calibrate hand-eye --out`): poses go out in
-    /// the robot's base frame. Without it (and without `frame = "bin"`)
+    /// Eye-to-hand (a camera fixed over the cell): the hand-eye result
+    /// (`zerobp calibrate hand-eye --out`), poses go out in the robot's
+    /// base frame. Without it, `flange_from_camera` or `frame = "bin"`,
     /// every trigger is answered `Fault(Config)`; an `exec` camera requires
-    /// it at startup.
+    /// one of the two files at startup.
     pub base_from_camera: Option<PathBuf>,
+    /// Eye-in-hand (the camera on the flange): the hand-eye result of
+    /// `zerobp calibrate hand-eye --mode eye-in-hand --out`. Each cycle
+    /// composes `base_from_flange · flange_from_camera` with the flange pose
+    /// at capture: the one the trigger carries (`TriggerAt`,
+    /// docs/protocol.md), else `capture_flange`.
+    pub flange_from_camera: Option<PathBuf>,
+    /// Eye-in-hand: the flange pose at capture for plain Triggers (a robot
+    /// that always captures from one taught pose), `{ translation_mm = [x,
+    /// y, z], quaternion_wxyz = [w, x, y, z] }` in the base frame. Without
+    /// it a plain Trigger is answered `Fault(Config)`.
+    pub capture_flange: Option<zerobp_calibration::files::PoseMm>,
     /// The frame poses go out in: `"base"` (the default: the robot's, by
     /// the hand-eye file) or `"bin"` (sim cells only: the bin frame of a
     /// camera that knows the bin, sim or synthetic replay; said at startup
     /// and in STATUS).
     #[serde(default)]
     pub frame: PoseFrame,
+}
+
+impl RobotConfig {
+    /// Whether a hand-eye file (either mode) is configured.
+    pub fn has_hand_eye(&self) -> bool {
+        self.base_from_camera.is_some() || self.flange_from_camera.is_some()
+    }
 }
 
 /// The frame poses are sent in (`robot.frame`).
@@ -222,13 +241,93 @@ pub struct BinConfig {
     /// instead of detecting the bin in each frame.
     #[serde(default)]
     pub calibrated: bool,
+    /// A fixed cell's bin (`[bin.box]`): used as the calibrated bin, and
+    /// every frame's floor and walls are checked against it first; a moved,
+    /// missing or covered bin is `NoPick(BinNotFound)` saying how far it
+    /// moved.
+    #[serde(rename = "box")]
+    pub configured: Option<BinBoxConfig>,
 }
 
-#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+/// The frame `[bin.box]`'s pose is given in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BinBoxFrame {
+    /// The robot's base frame, through the hand-eye file (the default: it
+    /// stays right when the camera is re-mounted and re-calibrated).
+    #[default]
+    Base,
+    /// The camera frame (a fixed camera only).
+    Camera,
+}
+
+/// The bin's inner box: the pose of its frame (origin at the inner floor's
+/// centre, z up out of the bin, x along its length) and its inner size.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct BinBoxConfig {
+    #[serde(default)]
+    pub frame: BinBoxFrame,
+    pub translation_mm: [f64; 3],
+    pub quaternion_wxyz: [f64; 4],
+    /// Inner length (x), width (y) and wall height (z), mm.
+    pub inner_mm: [f64; 3],
+    /// How far the frame's floor and walls may lie behind where the box
+    /// puts them, mm (sensor noise and the bin's play in its fixture).
+    #[serde(default = "default_bin_tolerance")]
+    pub tolerance_mm: f64,
+}
+
+impl BinBoxConfig {
+    /// The pose (`frame_from_bin`, metres) of the box.
+    pub fn pose(&self) -> Result<zerobp_core::geometry::transform::Rigid3> {
+        let p = zerobp_calibration::files::PoseMm {
+            translation_mm: self.translation_mm,
+            quaternion_wxyz: Some(self.quaternion_wxyz),
+            rotation_row_major: None,
+        };
+        p.to_rigid("bin.box").map_err(|e| anyhow::anyhow!("{e}"))
+    }
+}
+
+fn default_bin_tolerance() -> f64 {
+    10.0
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct OutputConfig {
     /// Write an overlay PNG of every cycle here (for commissioning).
     pub overlay_dir: Option<PathBuf>,
+    /// The black box: the last cycles on disk (capture, intrinsics, bin,
+    /// result, timings, overlay; `zerobp replay-cycle DIR/test/NNNNNN`
+    /// reproduces one, `zerobp estimate --scene DIR` runs on all). Default:
+    /// `$STATE_DIRECTORY/blackbox` under systemd, else none.
+    pub blackbox_dir: Option<PathBuf>,
+    /// Cycles the black box keeps (0: no black box).
+    #[serde(default = "default_blackbox_cycles")]
+    pub blackbox_cycles: usize,
+    /// Megabytes the black box keeps, all cycles together.
+    #[serde(default = "default_blackbox_mb")]
+    pub blackbox_mb: u64,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            overlay_dir: None,
+            blackbox_dir: None,
+            blackbox_cycles: default_blackbox_cycles(),
+            blackbox_mb: default_blackbox_mb(),
+        }
+    }
+}
+
+fn default_blackbox_cycles() -> usize {
+    50
+}
+fn default_blackbox_mb() -> u64 {
+    1000
 }
 
 /// Grasp choice (see `zerobp_core::grasp`).
@@ -400,10 +499,11 @@ impl Config {
                          dataset); a real camera needs robot.base_from_camera (zerobp calibrate hand-eye --out FILE)"
                     );
                 }
-                if self.robot.base_from_camera.is_none() {
+                if !self.robot.has_hand_eye() {
                     bail!(
                         "robot.base_from_camera is missing: a real camera needs the hand-eye calibration \
-                         (zerobp calibrate hand-eye --out FILE)"
+                         (zerobp calibrate hand-eye --out FILE; robot.flange_from_camera for a camera on the \
+                         flange)"
                     );
                 }
                 if self.bin.calibrated {
@@ -420,13 +520,58 @@ impl Config {
             }
             CameraConfig::Replay { .. } => {}
         }
-        if self.robot.frame == PoseFrame::Bin && self.robot.base_from_camera.is_some() {
+        let r = &self.robot;
+        if r.frame == PoseFrame::Bin && r.has_hand_eye() {
+            let key = if r.base_from_camera.is_some() { "base_from_camera" } else { "flange_from_camera" };
             bail!(
-                "robot.frame = \"bin\" and robot.base_from_camera contradict each other: poses go out in the \
+                "robot.frame = \"bin\" and robot.{key} contradict each other: poses go out in the \
                  robot's base frame (keep the hand-eye file, drop frame) or in the bin frame (a sim cell: drop \
-                 base_from_camera)"
+                 {key})"
             );
         }
+        if r.base_from_camera.is_some() && r.flange_from_camera.is_some() {
+            bail!(
+                "robot.base_from_camera and robot.flange_from_camera are both set: the camera is fixed over the \
+                 cell (eye-to-hand, keep base_from_camera) or on the flange (eye-in-hand, keep flange_from_camera)"
+            );
+        }
+        if let Some(p) = &r.capture_flange {
+            if r.flange_from_camera.is_none() {
+                bail!(
+                    "robot.capture_flange is a flange pose for a camera on the flange: set \
+                     robot.flange_from_camera too, or drop capture_flange (a fixed camera needs no flange pose)"
+                );
+            }
+            p.to_rigid("robot.capture_flange").map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        if let Some(b) = &self.bin.configured {
+            if self.bin.calibrated {
+                bail!(
+                    "bin.calibrated = true and [bin.box] contradict each other: the camera source's bin (sim, \
+                     replay) or the configured box, not both"
+                );
+            }
+            b.pose()?;
+            if !b.inner_mm.iter().all(|v| v.is_finite() && *v > 10.0 && *v < 5000.0) {
+                bail!("bin.box.inner_mm = {:?}: inner length, width and wall height, each 10..5000 mm", b.inner_mm);
+            }
+            if !(1.0..=100.0).contains(&b.tolerance_mm) {
+                bail!("bin.box.tolerance_mm = {}: must be 1..=100", b.tolerance_mm);
+            }
+            match b.frame {
+                BinBoxFrame::Base if !r.has_hand_eye() => bail!(
+                    "bin.box is in the robot's base frame (frame = \"base\", the default), which needs the \
+                     hand-eye file (robot.base_from_camera); or give the pose in the camera frame: frame = \"camera\""
+                ),
+                BinBoxFrame::Camera if r.flange_from_camera.is_some() => bail!(
+                    "bin.box.frame = \"camera\" with a camera on the flange: the camera moves, the bin does not; \
+                     give the box in the robot's base frame (frame = \"base\")"
+                ),
+                _ => {}
+            }
+        }
+        range("output.blackbox_cycles", self.output.blackbox_cycles as u64, 0, 100_000)?;
+        range("output.blackbox_mb", self.output.blackbox_mb, 10, 1_000_000)?;
         range("estimator.ort_threads", self.estimator.ort_threads as u64, 1, 64)?;
         if !(0.0..=1.0).contains(&self.pick.min_score) {
             bail!("pick.min_score = {}: must be 0..=1", self.pick.min_score);
@@ -514,6 +659,52 @@ device = "/dev/ttyUSB0"
         assert!(e.contains("robot.frame = \"bin\" needs a camera that knows the bin"), "{e}");
         let e = err(&bin.replace("\"bin\"", "\"world\""));
         assert!(e.contains("world") && e.contains("`bin`"), "{e}");
+    }
+
+    #[test]
+    fn a_camera_on_the_flange_is_configured_by_its_own_keys() {
+        let exec =
+            GOOD.replace("source = \"sim\"\npart = \"gear\"\ncount = [4, 8]", "source = \"exec\"\ncommand = [\"cap\"]");
+        let eih = format!("{exec}\n[robot]\nflange_from_camera = \"/etc/zerobp/flange_from_camera.toml\"\n");
+        let c = Config::parse(&eih, "t.toml").unwrap_or_else(|e| panic!("{e:#}"));
+        assert!(c.robot.has_hand_eye() && c.robot.capture_flange.is_none());
+        let taught = format!(
+            "{eih}capture_flange = {{ translation_mm = [350.0, 0.0, 900.0], quaternion_wxyz = [0.0, 1.0, 0.0, 0.0] }}\n"
+        );
+        let c = Config::parse(&taught, "t.toml").unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(c.robot.capture_flange.map(|p| p.translation_mm), Some([350.0, 0.0, 900.0]));
+        let e = err(&taught.replace("[0.0, 1.0, 0.0, 0.0]", "[0.0, 2.0, 0.0, 0.0]"));
+        assert!(e.contains("robot.capture_flange"), "{e}");
+        let e = err(&format!("{eih}base_from_camera = \"/etc/zerobp/he.toml\"\n"));
+        assert!(e.contains("both set") && e.contains("eye-in-hand"), "{e}");
+        let sim = format!(
+            "{GOOD}\n[robot]\ncapture_flange = {{ translation_mm = [0.0, 0.0, 0.0], quaternion_wxyz = [1.0, 0.0, 0.0, 0.0] }}\n"
+        );
+        let e = err(&sim);
+        assert!(e.contains("robot.capture_flange is a flange pose"), "{e}");
+    }
+
+    #[test]
+    fn a_configured_bin_box_is_checked_against_its_frame() {
+        let boxed = format!(
+            "{GOOD}\n[bin.box]\nframe = \"camera\"\ntranslation_mm = [0.0, 0.0, 1000.0]\n\
+             quaternion_wxyz = [0.0, 1.0, 0.0, 0.0]\ninner_mm = [300.0, 200.0, 150.0]\n"
+        );
+        let c = Config::parse(&boxed, "t.toml").unwrap_or_else(|e| panic!("{e:#}"));
+        let b = c.bin.configured.as_ref().expect("box");
+        assert_eq!((b.frame, b.tolerance_mm), (BinBoxFrame::Camera, 10.0));
+        let t = b.pose().unwrap_or_else(|e| panic!("{e:#}"));
+        assert!((t.translation.vector.z - 1.0).abs() < 1e-12);
+        let e = err(&boxed.replace("frame = \"camera\"\n", ""));
+        assert!(e.contains("robot.base_from_camera") && e.contains("frame = \"camera\""), "{e}");
+        let e = err(&boxed.replace("[300.0, 200.0, 150.0]", "[300.0, 200.0, 0.0]"));
+        assert!(e.contains("bin.box.inner_mm"), "{e}");
+        let e = err(&boxed.replace("[bin.box]", "[bin]\ncalibrated = true\n\n[bin.box]"));
+        assert!(e.contains("contradict"), "{e}");
+        let e = err(&format!("{boxed}tolerance_mm = 0.1\n"));
+        assert!(e.contains("bin.box.tolerance_mm"), "{e}");
+        let e = err(&boxed.replace("[0.0, 1.0, 0.0, 0.0]", "[0.0, 0.0, 0.0, 0.0]"));
+        assert!(e.contains("bin.box"), "{e}");
     }
 
     #[test]

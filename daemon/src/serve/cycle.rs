@@ -103,8 +103,9 @@ pub enum Input {
 pub enum Action {
     /// Send on the link; drop it unsent after `expires_ms`.
     Send { msg: Message, expires_ms: Millis },
-    /// Start a cycle on the worker.
-    StartCycle { seq: u32, part_id: u16 },
+    /// Start a cycle on the worker; `flange` is the flange pose the
+    /// trigger carried (eye-in-hand, [`Message::TriggerAt`]).
+    StartCycle { seq: u32, part_id: u16, flange: Option<PoseMm> },
     /// The cycle `seq` is over (timed out): the worker should stop it.
     Cancel { seq: u32 },
     /// An operator-level event to log and show in STATUS=.
@@ -148,6 +149,7 @@ enum Stage {
 struct Running {
     seq: u32,
     part_id: u16,
+    flange: Option<PoseMm>,
     started_ms: Millis,
     /// When the frame was captured.
     captured_at_ms: Option<Millis>,
@@ -260,7 +262,7 @@ impl Controller {
             self.link_lost = false;
             out.push(Action::Event(Event::LinkRestored));
         }
-        let Message::Trigger { seq, part_id } = msg else { return };
+        let Some((seq, part_id, flange)) = msg.trigger() else { return };
         self.counters.triggers += 1;
         self.send(now, Message::Ack { seq }, out);
         if self.running.is_some_and(|r| r.seq == seq) {
@@ -293,13 +295,14 @@ impl Controller {
             self.running = Some(Running {
                 seq,
                 part_id,
+                flange,
                 started_ms: now,
                 captured_at_ms: None,
                 stage,
                 stage_deadline_ms: now + self.timing.capture_ms.min(self.timing.budget_ms),
             });
             if stage == Stage::Capture {
-                out.push(Action::StartCycle { seq, part_id });
+                out.push(Action::StartCycle { seq, part_id, flange });
             }
         }
     }
@@ -328,7 +331,7 @@ impl Controller {
                     // The worker is free: a trigger waiting for it starts.
                     if let Some(q) = self.running.filter(|q| q.stage == Stage::Queued) {
                         self.running = Some(Running { stage: Stage::Capture, ..q });
-                        out.push(Action::StartCycle { seq: q.seq, part_id: q.part_id });
+                        out.push(Action::StartCycle { seq: q.seq, part_id: q.part_id, flange: q.flange });
                     }
                 }
                 self.counters.late_discarded += 1;
@@ -540,11 +543,30 @@ mod tests {
     }
 
     #[test]
+    fn a_trigger_at_hands_its_flange_pose_to_the_cycle_even_when_it_waits() {
+        let flange = PoseMm { x_mm: 350.0, y_mm: 0.0, z_mm: 640.0, qw: 0.0, qx: 1.0, qy: 0.0, qz: 0.0 };
+        let mut c = ctl();
+        let a = c.handle(0, Input::Received(Message::TriggerAt { seq: 1, part_id: 1, flange }));
+        assert!(a.contains(&Action::Send { msg: Message::Ack { seq: 1 }, expires_ms: 50 }));
+        assert!(a.contains(&Action::StartCycle { seq: 1, part_id: 1, flange: Some(flange) }), "{a:?}");
+        // It times out in estimation; the next TriggerAt waits for the worker
+        // to stop and then starts with its own flange pose.
+        c.handle(10, Input::Worker(WorkerReport::Captured { seq: 1 }));
+        c.handle(700, Input::Tick);
+        let moved = PoseMm { x_mm: 360.0, ..flange };
+        let a = c.handle(750, Input::Received(Message::TriggerAt { seq: 2, part_id: 1, flange: moved }));
+        assert!(!a.iter().any(|x| matches!(x, Action::StartCycle { .. })), "{a:?}");
+        let a = c.handle(800, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }));
+        assert!(a.contains(&Action::StartCycle { seq: 2, part_id: 1, flange: Some(moved) }), "{a:?}");
+        assert!(results(&a).is_empty(), "the late pose is not sent: {a:?}");
+    }
+
+    #[test]
     fn a_trigger_gets_ack_then_exactly_one_result_with_its_seq() {
         let mut c = ctl();
         let a = c.handle(10, Input::Received(Message::Trigger { seq: 42, part_id: 1 }));
         assert!(a.contains(&Action::Send { msg: Message::Ack { seq: 42 }, expires_ms: 60 }));
-        assert!(a.contains(&Action::StartCycle { seq: 42, part_id: 1 }));
+        assert!(a.contains(&Action::StartCycle { seq: 42, part_id: 1, flange: None }));
         assert!(
             c.handle(100, Input::Worker(WorkerReport::Captured { seq: 42 }))
                 .iter()
@@ -585,13 +607,13 @@ mod tests {
         assert!(!a.iter().any(|x| matches!(x, Action::StartCycle { .. })));
         // …the late pose is dropped, and the waiting trigger's cycle starts.
         let a = c.handle(800, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }));
-        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 2, part_id: 1 }));
+        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 2, part_id: 1, flange: None }));
         c.handle(850, Input::Worker(WorkerReport::Captured { seq: 2 }));
         let r = results(&c.handle(900, Input::Worker(WorkerReport::Done { seq: 2, outcome: pick() })));
         // Its cycle time counts from its trigger.
         assert_eq!((r.len(), r[0].seq, r[0].status, r[0].cycle_ms), (1, 2, Status::Ok, 150));
         let a = c.handle(910, Input::Received(Message::Trigger { seq: 3, part_id: 1 }));
-        assert!(a.contains(&Action::StartCycle { seq: 3, part_id: 1 }));
+        assert!(a.contains(&Action::StartCycle { seq: 3, part_id: 1, flange: None }));
     }
 
     #[test]
@@ -614,7 +636,7 @@ mod tests {
         let a = c.handle(1200, Input::Worker(WorkerReport::Done { seq: 1, outcome: pick() }));
         assert!(results(&a).is_empty() && !a.iter().any(|x| matches!(x, Action::StartCycle { .. })));
         let a = c.handle(1210, Input::Received(Message::Trigger { seq: 4, part_id: 1 }));
-        assert!(a.contains(&Action::StartCycle { seq: 4, part_id: 1 }));
+        assert!(a.contains(&Action::StartCycle { seq: 4, part_id: 1, flange: None }));
     }
 
     #[test]
@@ -630,7 +652,7 @@ mod tests {
         let a = c.handle(350, Input::Worker(WorkerReport::Captured { seq: 7 }));
         assert!(results(&a).is_empty() && !a.iter().any(|x| matches!(x, Action::StartCycle { .. })), "{a:?}");
         let a = c.handle(360, Input::Worker(WorkerReport::Done { seq: 7, outcome: pick() }));
-        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 7, part_id: 1 }));
+        assert!(results(&a).is_empty() && a.contains(&Action::StartCycle { seq: 7, part_id: 1, flange: None }));
         c.handle(400, Input::Worker(WorkerReport::Captured { seq: 7 }));
         let r = results(&c.handle(500, Input::Worker(WorkerReport::Done { seq: 7, outcome: pick() })));
         assert_eq!((r.len(), r[0].status, r[0].cycle_ms), (1, Status::Ok, 180));
@@ -700,7 +722,7 @@ mod tests {
         );
         c.handle(3, Input::Worker(WorkerReport::Done { seq: 2, outcome: pick() }));
         let a = c.handle(4, Input::Received(Message::Trigger { seq: 4, part_id: 99 }));
-        assert!(a.contains(&Action::StartCycle { seq: 4, part_id: 99 }));
+        assert!(a.contains(&Action::StartCycle { seq: 4, part_id: 99, flange: None }));
     }
 
     #[test]

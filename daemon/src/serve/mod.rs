@@ -2,6 +2,7 @@
 //! worker thread, cameras, the PLC links (serial, CAN) and the systemd
 //! notifier, joined by the async shell in [`run`].
 
+pub mod blackbox;
 pub mod camera;
 pub mod can_link;
 pub mod config;

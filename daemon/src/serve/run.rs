@@ -57,21 +57,31 @@ impl std::fmt::Debug for Parts {
     }
 }
 
-/// Reads the hand-eye result (`robot.base_from_camera`): as `zerobp
-/// calibrate hand-eye` writes it, or by hand (see
-/// `zerobp_calibration::files::parse_hand_eye_file`).
-pub fn read_base_from_camera(path: &std::path::Path) -> Result<zerobp_core::geometry::transform::Rigid3> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read robot.base_from_camera {}", path.display()))?;
-    let (mode, t) = zerobp_calibration::files::parse_hand_eye_file(&text)
-        .with_context(|| format!("robot.base_from_camera {}", path.display()))?;
-    anyhow::ensure!(
-        mode == zerobp_calibration::handeye::HandEyeMode::EyeToHand,
-        "{}: an eye-in-hand calibration (flange_from_camera) needs the flange pose at capture time, \
-         which the daemon does not receive yet: use a fixed camera (eye-to-hand)",
-        path.display()
-    );
+/// Reads a hand-eye result as `zerobp calibrate hand-eye` writes it, or by
+/// hand (see `zerobp_calibration::files::parse_hand_eye_file`), named by its
+/// config key `robot.{key}`, which says the mode the file must have.
+pub fn read_hand_eye(
+    path: &std::path::Path,
+    mode: zerobp_calibration::handeye::HandEyeMode,
+) -> Result<zerobp_core::geometry::transform::Rigid3> {
+    use zerobp_calibration::handeye::HandEyeMode;
+    let key = mode.solved_name();
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read robot.{key} {}", path.display()))?;
+    let (found, t) = zerobp_calibration::files::parse_hand_eye_file(&text)
+        .with_context(|| format!("robot.{key} {}", path.display()))?;
+    if found != mode {
+        let (is, other) = match found {
+            HandEyeMode::EyeInHand => ("an eye-in-hand calibration (camera on the flange)", "flange_from_camera"),
+            HandEyeMode::EyeToHand => ("an eye-to-hand calibration (camera fixed over the cell)", "base_from_camera"),
+        };
+        anyhow::bail!("robot.{key} {}: the file is {is}: set it as robot.{other} instead", path.display());
+    }
     Ok(t)
+}
+
+/// Reads the eye-to-hand result (`robot.base_from_camera`).
+pub fn read_base_from_camera(path: &std::path::Path) -> Result<zerobp_core::geometry::transform::Rigid3> {
+    read_hand_eye(path, zerobp_calibration::handeye::HandEyeMode::EyeToHand)
 }
 
 /// Builds the serving parts from a validated config.
@@ -94,14 +104,58 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
         }
     };
     // Validated: a hand-eye file and frame = "bin" never come together.
-    let base = match (&cfg.robot.base_from_camera, cfg.robot.frame) {
-        (Some(p), _) => BaseFrame::Calibrated(read_base_from_camera(p)?),
-        (None, PoseFrame::Bin) => BaseFrame::Bin,
-        (None, PoseFrame::Base) => BaseFrame::Missing,
+    let r = &cfg.robot;
+    let base = match (&r.base_from_camera, &r.flange_from_camera, r.frame) {
+        (Some(p), _, _) => BaseFrame::Calibrated(read_base_from_camera(p)?),
+        (None, Some(p), _) => BaseFrame::EyeInHand {
+            flange_from_camera: read_hand_eye(p, zerobp_calibration::handeye::HandEyeMode::EyeInHand)?,
+            capture_flange: match &r.capture_flange {
+                Some(f) => Some(f.to_rigid("robot.capture_flange")?),
+                None => None,
+            },
+        },
+        (None, None, PoseFrame::Bin) => BaseFrame::Bin,
+        (None, None, PoseFrame::Base) => BaseFrame::Missing,
     };
     let manifest = store.dir().join(zerobp_cad::install::MANIFEST);
+    let blackbox = match (&cfg.output.blackbox_dir, std::env::var_os("STATE_DIRECTORY")) {
+        _ if cfg.output.blackbox_cycles == 0 => None,
+        (Some(d), _) => Some(d.clone()),
+        (None, Some(state)) => Some(PathBuf::from(state).join("blackbox")),
+        (None, None) => None,
+    };
+    let blackbox = match blackbox {
+        Some(dir) => {
+            let bb = crate::serve::blackbox::BlackBox::open(
+                crate::serve::blackbox::BlackBoxConfig {
+                    dir: dir.clone(),
+                    max_cycles: cfg.output.blackbox_cycles,
+                    max_bytes: cfg.output.blackbox_mb * 1_000_000,
+                },
+                store.clone(),
+            )?;
+            tracing::info!(
+                dir = %dir.display(),
+                "black box: the last {} cycles (at most {} MB), from cycle {}",
+                cfg.output.blackbox_cycles,
+                cfg.output.blackbox_mb,
+                bb.next_cycle()
+            );
+            Some(bb)
+        }
+        None => None,
+    };
     let mut est = PacEstimator::new(store, ids.clone(), base);
+    est.blackbox = blackbox;
     est.calibrated_bin = cfg.bin.calibrated;
+    if let Some(b) = &cfg.bin.configured {
+        est.configured_bin = Some(crate::serve::worker::ConfiguredBin {
+            pose: b.pose()?,
+            in_base: b.frame == crate::serve::config::BinBoxFrame::Base,
+            inner_m: b.inner_mm.map(|v| v / zerobp_core::geometry::transform::MM_PER_M),
+            tolerance_m: b.tolerance_mm / zerobp_core::geometry::transform::MM_PER_M,
+        });
+    }
     let e = &cfg.estimator;
     if let Some(precision) = e.backend.precision() {
         let manifest = e.learned_manifest.clone().unwrap_or_else(|| PathBuf::from(zerobp_learned::DEFAULT_MANIFEST));
@@ -208,7 +262,7 @@ pub async fn serve(
     let Parts { timing, reopen, part_ids, camera, estimator, opener, notifier, clock, watch, base } = parts;
     // Said once at startup, and in every STATUS unless it is the robot's frame.
     let frame_note = match base {
-        BaseFrame::Calibrated(_) => {
+        BaseFrame::Calibrated(_) | BaseFrame::EyeInHand { .. } => {
             tracing::info!("{}", base.describe());
             None
         }
@@ -312,11 +366,13 @@ pub async fn serve(
                             tracing::warn!("link queue full, message dropped: {e}");
                         }
                     }
-                    Action::StartCycle { seq, part_id } => {
-                        tracing::debug!(seq, part_id, "trigger");
+                    Action::StartCycle { seq, part_id, flange } => {
+                        tracing::debug!(seq, part_id, ?flange, "trigger");
                         jobs += 1;
                         job_of_seq = Some((seq, jobs));
-                        job_tx.send(Job::Cycle { seq, part_id, job: jobs }).context("the pipeline thread stopped")?;
+                        job_tx
+                            .send(Job::Cycle { seq, part_id, flange, job: jobs })
+                            .context("the pipeline thread stopped")?;
                     }
                     Action::Cancel { seq } => match job_of_seq {
                         Some((s, job)) if s == seq => cancel.cancel(job),
@@ -473,6 +529,14 @@ mod tests {
         )
         .expect("write the eye-in-hand file");
         let e = read_base_from_camera(&eih).err().map(|e| format!("{e:#}")).unwrap_or_default();
-        assert!(e.contains("eye-in-hand"), "{e}");
+        assert!(e.contains("eye-in-hand") && e.contains("robot.flange_from_camera instead"), "{e}");
+        let t = read_hand_eye(&eih, zerobp_calibration::handeye::HandEyeMode::EyeInHand)
+            .unwrap_or_else(|e| panic!("{e:#}"));
+        assert!((t.translation.vector - nalgebra::Vector3::new(0.0, 0.0, 0.1)).norm() < 1e-12);
+        let e = read_hand_eye(&written, zerobp_calibration::handeye::HandEyeMode::EyeInHand)
+            .err()
+            .map(|e| format!("{e:#}"))
+            .unwrap_or_default();
+        assert!(e.contains("robot.flange_from_camera") && e.contains("robot.base_from_camera instead"), "{e}");
     }
 }

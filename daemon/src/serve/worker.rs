@@ -28,7 +28,8 @@ pub trait Estimator: Send {
     /// Loads what `part_id` needs ahead of the first trigger; an error is
     /// reported at startup and again as `Fault(Model)` on each trigger.
     fn preload(&mut self, part_id: u16) -> Result<()>;
-    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome;
+    /// The pick for `request` in `capture`.
+    fn estimate(&mut self, capture: &Capture, request: &Request, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome;
     /// The slow half of a reload — re-reading the installed parts and
     /// loading new models — as a job for another thread, so cycles go on
     /// meanwhile.
@@ -43,6 +44,16 @@ pub trait Estimator: Send {
     }
     /// The part ids currently served.
     fn part_ids(&self) -> BTreeSet<u16>;
+}
+
+/// What a trigger asks of a cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Request {
+    pub seq: u32,
+    pub part_id: u16,
+    /// `base_from_flange` at capture, when the trigger carried it
+    /// (eye-in-hand, `TriggerAt`).
+    pub flange: Option<PoseMm>,
 }
 
 /// Models loaded off the pipeline thread for a reload.
@@ -68,21 +79,65 @@ pub enum BaseFrame {
     /// The bin frame of sources that know it (sim, synthetic replay), said
     /// so explicitly (`robot.frame = "bin"`, the demo).
     Bin,
+    /// A camera on the flange (eye-in-hand): `base_from_camera =
+    /// base_from_flange · flange_from_camera`, the flange pose from the
+    /// trigger or else the configured capture pose.
+    EyeInHand { flange_from_camera: Rigid3, capture_flange: Option<Rigid3> },
     /// Neither: every cycle is a `Fault(Config)`.
     Missing,
 }
 
+/// `base_from_flange` from the wire's pose: millimetres and a quaternion
+/// that must be unit to 1e-3 (a PLC's REAL arithmetic keeps 1e-6), or the
+/// `Fault(Config)` text saying what is wrong with it.
+pub fn flange_pose(p: &PoseMm) -> Result<Rigid3, String> {
+    let v = [p.x_mm, p.y_mm, p.z_mm, p.qw, p.qx, p.qy, p.qz];
+    if !v.iter().all(|x| x.is_finite()) {
+        return Err("TriggerAt flange pose is not finite (NaN or infinity)".into());
+    }
+    let q = nalgebra::Quaternion::new(p.qw as f64, p.qx as f64, p.qy as f64, p.qz as f64);
+    let n = q.norm();
+    if (n - 1.0).abs() > 1e-3 {
+        return Err(format!("TriggerAt flange quaternion has norm {n:.4}: send a unit quaternion (w, x, y, z)"));
+    }
+    if v[..3].iter().any(|x| x.abs() > 1e5) {
+        return Err(format!(
+            "TriggerAt flange at ({:.0}, {:.0}, {:.0}) mm: more than 100 m out",
+            p.x_mm, p.y_mm, p.z_mm
+        ));
+    }
+    let mm = zerobp_core::geometry::transform::MM_PER_M;
+    let t = nalgebra::Translation3::new(p.x_mm as f64 / mm, p.y_mm as f64 / mm, p.z_mm as f64 / mm);
+    Ok(Rigid3::from_parts(t, nalgebra::UnitQuaternion::from_quaternion(q)))
+}
+
 impl BaseFrame {
     /// `base_from_camera` for a frame whose bin the camera knows (or not),
-    /// or the `Fault(Config)` text saying what to configure.
+    /// captured with the flange where the trigger says (`flange`, used
+    /// only eye-in-hand), or the `Fault(Config)` text saying what to
+    /// configure or send.
     pub fn base_from_camera(
         &self,
         bin: Option<&zerobp_core::frame::bin::BinBox>,
         frame: &str,
+        flange: Option<&PoseMm>,
     ) -> Result<Rigid3, String> {
         // The texts go on the wire too (at most 100 bytes there).
         match (self, bin) {
             (BaseFrame::Calibrated(t), _) => Ok(*t),
+            (BaseFrame::EyeInHand { flange_from_camera, capture_flange }, _) => {
+                let base_from_flange = match (flange, capture_flange) {
+                    (Some(p), _) => flange_pose(p)?,
+                    (None, Some(fixed)) => *fixed,
+                    (None, None) => {
+                        return Err(
+                            "eye-in-hand: send TriggerAt with the flange pose, or set robot.capture_flange".into()
+                        );
+                    }
+                };
+                Ok(zerobp_calibration::handeye::HandEyeMode::EyeInHand
+                    .base_from_camera(flange_from_camera, &base_from_flange))
+            }
             (BaseFrame::Bin, Some(b)) => Ok(b.camera_from_bin.inverse()),
             (BaseFrame::Bin, None) => {
                 Err(format!("robot.frame = \"bin\" but {frame} has no known bin: set robot.base_from_camera"))
@@ -97,11 +152,40 @@ impl BaseFrame {
     pub fn describe(&self) -> &'static str {
         match self {
             BaseFrame::Calibrated(_) => "poses in the robot base frame",
+            BaseFrame::EyeInHand { capture_flange: None, .. } => {
+                "poses in the robot base frame; camera on the flange: each trigger must carry the flange pose \
+                 (TriggerAt)"
+            }
+            BaseFrame::EyeInHand { capture_flange: Some(_), .. } => {
+                "poses in the robot base frame; camera on the flange: the flange pose of TriggerAt, else \
+                 robot.capture_flange"
+            }
             BaseFrame::Bin => "poses in the bin frame (robot.frame = \"bin\", a sim cell)",
             BaseFrame::Missing => {
                 "no hand-eye calibration: every trigger answers Fault(Config) (set robot.base_from_camera from \
                  zerobp calibrate hand-eye --out FILE, or robot.frame = \"bin\" for a sim cell)"
             }
+        }
+    }
+}
+
+/// The bin box of the config (`[bin.box]`).
+#[derive(Debug, Clone, Copy)]
+pub struct ConfiguredBin {
+    /// `base_from_bin` (`in_base`) or `camera_from_bin`.
+    pub pose: Rigid3,
+    pub in_base: bool,
+    pub inner_m: [f64; 3],
+    pub tolerance_m: f64,
+}
+
+impl ConfiguredBin {
+    /// The prior for a frame taken with `base_from_camera`.
+    pub fn prior(&self, base_from_camera: &Rigid3) -> BinPrior {
+        let camera_from_bin = if self.in_base { base_from_camera.inverse() * self.pose } else { self.pose };
+        BinPrior::Configured {
+            bin: zerobp_core::frame::bin::BinBox { camera_from_bin, inner_m: self.inner_m },
+            tolerance_m: self.tolerance_m,
         }
     }
 }
@@ -133,6 +217,10 @@ pub struct PacEstimator {
     pub params: PipelineParams,
     pub base: BaseFrame,
     pub calibrated_bin: bool,
+    /// A fixed cell's configured bin (`[bin.box]`), checked every frame.
+    pub configured_bin: Option<ConfiguredBin>,
+    /// The last cycles on disk (`[output] blackbox_*`).
+    pub blackbox: Option<crate::serve::blackbox::BlackBox>,
     pub overlay_dir: Option<PathBuf>,
     pub pick: PickConfig,
     /// The learned network, when configured and loadable (else FPFH).
@@ -160,6 +248,8 @@ impl PacEstimator {
             },
             base,
             calibrated_bin: false,
+            configured_bin: None,
+            blackbox: None,
             overlay_dir: None,
             pick: PickConfig::default(),
             graphs: None,
@@ -363,18 +453,20 @@ impl Estimator for PacEstimator {
         report
     }
 
-    fn estimate(&mut self, capture: &Capture, part_id: u16, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome {
+    fn estimate(&mut self, capture: &Capture, request: &Request, should_stop: &(dyn Fn() -> bool + Sync)) -> Outcome {
         self.cycles += 1;
-        let loaded = match self.model(part_id) {
+        let loaded = match self.model(request.part_id) {
             Ok(m) => m,
             Err(e) => return Outcome::Fault { code: FaultCode::Model, text: format!("{e:#}") },
         };
-        let base_from_camera = match self.base.base_from_camera(capture.bin.as_ref(), &capture.name) {
-            Ok(t) => t,
-            Err(text) => return Outcome::Fault { code: FaultCode::Config, text },
-        };
-        let prior = match (&capture.bin, self.calibrated_bin) {
-            (Some(b), true) => BinPrior::Calibrated(*b),
+        let base_from_camera =
+            match self.base.base_from_camera(capture.bin.as_ref(), &capture.name, request.flange.as_ref()) {
+                Ok(t) => t,
+                Err(text) => return Outcome::Fault { code: FaultCode::Config, text },
+            };
+        let prior = match (&self.configured_bin, &capture.bin, self.calibrated_bin) {
+            (Some(c), _, _) => c.prior(&base_from_camera),
+            (None, Some(b), true) => BinPrior::Calibrated(*b),
             _ => BinPrior::Detect,
         };
         let df = &capture.depth;
@@ -411,16 +503,69 @@ impl Estimator for PacEstimator {
                 tracing::warn!(path = %path.display(), "cannot write overlay: {e}");
             }
         }
-        let n = frame.found.min(u16::MAX as usize) as u16;
-        match frame.outcome {
-            Ok(c) => Outcome::Pick { grasp: pose_mm(&c.base_from_gripper), score: c.score as f32, candidates: n },
-            Err(np) => {
-                let text = match np.reason {
-                    NoPickReason::BinNotFound => format!("bin of {}: {}", capture.name, np.text),
-                    _ => np.text,
-                };
-                Outcome::NoPick { reason: np.reason, candidates: n, text }
-            }
+        let outcome = outcome_of(&frame.outcome, frame.found, &capture.name);
+        if let (Outcome::NoPick { reason: NoPickReason::BinNotFound, text, .. }, Some(_)) =
+            (&outcome, &self.configured_bin)
+        {
+            tracing::warn!("{text}");
+        }
+        if let Some(bb) = self.blackbox.as_mut() {
+            let meta = crate::serve::blackbox::CycleRecord {
+                format: crate::serve::blackbox::FORMAT,
+                producer: format!("zerobp {}", env!("CARGO_PKG_VERSION")),
+                cycle: 0,
+                unix_ms: std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_millis() as u64),
+                seq: request.seq,
+                part_id: request.part_id,
+                model: self.parts.get(&request.part_id).cloned().unwrap_or_default(),
+                model_source_sha256: String::new(),
+                backend: loaded.part.backend_name().to_string(),
+                capture: capture.name.clone(),
+                flange: request.flange,
+                base_from_camera,
+                prior,
+                intrinsics: df.intrinsics,
+                params: self.params.clone(),
+                pick: self.pick.settings,
+                gripper: self.pick.gripper.clone(),
+                recall: last.is_some(),
+                stages_ms: stages.iter().map(|(s, ms)| (format!("{s:?}"), *ms)).collect(),
+                vision_ms: t0.elapsed().as_millis() as u64,
+                outcome: crate::serve::blackbox::RecordedOutcome::of(&outcome),
+            };
+            bb.record(crate::serve::blackbox::Record {
+                meta,
+                depth: df.clone(),
+                recall: last,
+                part: loaded.clone(),
+                poses: frame.candidates.iter().map(|c| (c.camera_from_model, c.score)).collect(),
+                picked: frame.outcome.as_ref().ok().map(|c| c.candidate),
+                roi: frame.detection.as_ref().map(|d| d.roi.clone()),
+                bin: frame.detection.as_ref().map(|d| d.bin),
+            });
+        }
+        outcome
+    }
+}
+
+/// The wire's outcome of a frame's pick: the grasp in mm, or the NoPick
+/// with its reason (a missing bin named by the capture's frame).
+pub fn outcome_of(
+    outcome: &Result<zerobp_core::grasp::PickChoice, zerobp_pipeline::NoPick>,
+    found: usize,
+    capture: &str,
+) -> Outcome {
+    let n = found.min(u16::MAX as usize) as u16;
+    match outcome {
+        Ok(c) => Outcome::Pick { grasp: pose_mm(&c.base_from_gripper), score: c.score as f32, candidates: n },
+        Err(np) => {
+            let text = match np.reason {
+                NoPickReason::BinNotFound => format!("bin of {capture}: {}", np.text),
+                _ => np.text.clone(),
+            };
+            Outcome::NoPick { reason: np.reason, candidates: n, text }
         }
     }
 }
@@ -431,6 +576,8 @@ pub enum Job {
     Cycle {
         seq: u32,
         part_id: u16,
+        /// The trigger's flange pose (eye-in-hand).
+        flange: Option<PoseMm>,
         /// The run loop's number of this cycle (from 1), for [`CancelFlag`].
         job: u64,
     },
@@ -474,8 +621,8 @@ pub fn run_worker(
     cancel: CancelFlag,
 ) {
     while let Ok(job) = jobs.recv() {
-        let (seq, part_id, job) = match job {
-            Job::Cycle { seq, part_id, job } => (seq, part_id, job),
+        let (seq, request, job) = match job {
+            Job::Cycle { seq, part_id, flange, job } => (seq, Request { seq, part_id, flange }, job),
             Job::Reload => {
                 let job = estimator.begin_reload();
                 let back = requeue.clone();
@@ -494,7 +641,7 @@ pub fn run_worker(
                 continue;
             }
         };
-        let span = tracing::info_span!("cycle", seq, part_id);
+        let span = tracing::info_span!("cycle", seq, part_id = request.part_id);
         let _enter = span.enter();
         let capture = match camera.capture() {
             Ok(c) => c,
@@ -513,10 +660,11 @@ pub fn run_worker(
         let outcome = if cancel.is_cancelled(job) {
             Outcome::Fault { code: FaultCode::Timeout, text: "cancelled before or during the capture".into() }
         } else {
-            estimator.estimate(&capture, part_id, &|| cancel.is_cancelled(job))
+            estimator.estimate(&capture, &request, &|| cancel.is_cancelled(job))
         };
         let _ = reports.send(WorkerReport::Done { seq, outcome });
         camera.prepare_next();
+        crate::memory::release_free_heap();
     }
 }
 
@@ -571,7 +719,7 @@ mod tests {
         let (job_tx, job_rx) = std::sync::mpsc::channel();
         let (rep_tx, mut rep_rx) = tokio::sync::mpsc::unbounded_channel();
         for &(seq, job) in jobs {
-            job_tx.send(Job::Cycle { seq, part_id: 1, job }).expect("queue the job");
+            job_tx.send(Job::Cycle { seq, part_id: 1, flange: None, job }).expect("queue the job");
         }
         job_tx.send(Job::Stop).expect("queue the stop");
         before();
@@ -589,7 +737,7 @@ mod tests {
         fn preload(&mut self, _: u16) -> Result<()> {
             Ok(())
         }
-        fn estimate(&mut self, _: &Capture, _: u16, _: &(dyn Fn() -> bool + Sync)) -> Outcome {
+        fn estimate(&mut self, _: &Capture, _: &Request, _: &(dyn Fn() -> bool + Sync)) -> Outcome {
             Outcome::Pick {
                 grasp: PoseMm { x_mm: 0.0, y_mm: 0.0, z_mm: 0.0, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0 },
                 score: 1.0,
@@ -655,20 +803,63 @@ mod tests {
         let bin = BinBox { camera_from_bin, inner_m: [0.4, 0.3, 0.2] };
         // Neither a hand-eye file nor robot.frame = "bin": Fault(Config), bin or no bin.
         for known in [Some(&bin), None] {
-            let e = BaseFrame::Missing.base_from_camera(known, "f").expect_err("no frame");
+            let e = BaseFrame::Missing.base_from_camera(known, "f", None).expect_err("no frame");
             assert!(e.contains("robot.base_from_camera") && e.contains("robot.frame = \"bin\""), "{e}");
             assert!(e.len() <= 100, "fits the wire's fault text: {e}");
         }
         // Said explicitly: the bin frame, where the camera knows the bin.
-        let t = BaseFrame::Bin.base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        let t = BaseFrame::Bin.base_from_camera(Some(&bin), "f", None).unwrap_or_else(|e| panic!("{e}"));
         let p_in_bin = t * (camera_from_bin * nalgebra::Point3::new(0.01, 0.02, 0.03));
         assert!((p_in_bin - nalgebra::Point3::new(0.01, 0.02, 0.03)).norm() < 1e-12);
-        let e = BaseFrame::Bin.base_from_camera(None, "scene000001_im000002").expect_err("no bin");
+        let e = BaseFrame::Bin.base_from_camera(None, "scene000001_im000002", None).expect_err("no bin");
         assert!(e.contains("scene000001_im000002") && e.len() <= 100, "{e}");
         // A hand-eye file wins over any bin.
         let he = Rigid3::from_parts(Translation3::new(0.5, 0.0, 1.2), nalgebra::UnitQuaternion::identity());
-        let t = BaseFrame::Calibrated(he).base_from_camera(Some(&bin), "f").unwrap_or_else(|e| panic!("{e}"));
+        let t = BaseFrame::Calibrated(he).base_from_camera(Some(&bin), "f", None).unwrap_or_else(|e| panic!("{e}"));
         assert!((t.translation.vector - he.translation.vector).norm() < 1e-12);
+    }
+
+    #[test]
+    fn eye_in_hand_composes_the_flange_pose_of_the_trigger_else_the_configured_one() {
+        use std::f64::consts::FRAC_PI_2;
+        let flange_from_camera = Rigid3::from_parts(
+            Translation3::new(0.0, 0.05, 0.1),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), FRAC_PI_2),
+        );
+        let base_from_flange = Rigid3::from_parts(
+            Translation3::new(0.35, -0.0125, 0.64),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let on_wire = pose_mm(&base_from_flange);
+        let eih = BaseFrame::EyeInHand { flange_from_camera, capture_flange: None };
+        let t = eih.base_from_camera(None, "f", Some(&on_wire)).unwrap_or_else(|e| panic!("{e}"));
+        // A point 1 m in front of the camera, by hand: camera → flange → base.
+        let p = nalgebra::Point3::new(0.0, 0.0, 1.0);
+        let by_hand = base_from_flange * (flange_from_camera * p);
+        assert!((t * p - by_hand).norm() < 1e-6, "{:?} vs {by_hand:?}", t * p);
+        // A plain Trigger: the configured capture pose, or Fault(Config).
+        let e = eih.base_from_camera(None, "f", None).expect_err("no flange pose");
+        assert!(e.contains("TriggerAt") && e.contains("robot.capture_flange") && e.len() <= 100, "{e}");
+        let fixed = BaseFrame::EyeInHand { flange_from_camera, capture_flange: Some(base_from_flange) };
+        let t2 = fixed.base_from_camera(None, "f", None).unwrap_or_else(|e| panic!("{e}"));
+        assert!((t2 * p - by_hand).norm() < 1e-9);
+        // The trigger's pose wins over the configured one.
+        let moved = PoseMm { x_mm: on_wire.x_mm + 100.0, ..on_wire };
+        let t3 = fixed.base_from_camera(None, "f", Some(&moved)).unwrap_or_else(|e| panic!("{e}"));
+        assert!(((t3 * p - by_hand) - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-6);
+        // Bad poses are named, never used.
+        for (bad, says) in [
+            (PoseMm { qw: 0.5, ..on_wire }, "norm"),
+            (PoseMm { x_mm: f32::NAN, ..on_wire }, "not finite"),
+            (PoseMm { z_mm: 2e5, ..on_wire }, "100 m"),
+        ] {
+            let e = eih.base_from_camera(None, "f", Some(&bad)).expect_err("bad pose");
+            assert!(e.contains(says) && e.len() <= 100, "{e}");
+        }
+        // A fixed camera ignores a flange pose.
+        let fixed_cam = BaseFrame::Calibrated(flange_from_camera);
+        let t4 = fixed_cam.base_from_camera(None, "f", Some(&on_wire)).unwrap_or_else(|e| panic!("{e}"));
+        assert!((t4 * p - flange_from_camera * p).norm() < 1e-12);
     }
 
     #[test]
