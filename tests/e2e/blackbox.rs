@@ -5,27 +5,14 @@
 
 use std::time::Duration;
 
-use super::daemon::{Daemon, PtyPair, plc};
-use super::{shared_part, zerobp};
+use super::daemon::{Daemon, PtyPair, gear_piles, gear_store, plc};
+use super::zerobp;
 
 #[test]
 fn the_black_box_keeps_the_last_cycles_and_replays_them_exactly() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let gear = shared_part("sileane/gear.stl");
-    let ds = dir.path().join("frames");
-    let o = zerobp()
-        .args(["--log", "warn", "synth", "--out", ds.to_str().expect("utf8"), "--part", gear.to_str().expect("utf8")])
-        .args(["--images", "3", "--count", "3..4", "--seed", "8", "--width", "320", "--height", "256"])
-        .args(["--focal", "270.774", "--threads", "1"])
-        .output()
-        .expect("synth");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let store = dir.path().join("store");
-    let o = zerobp()
-        .args(["cad", "prepare", gear.to_str().expect("utf8"), "--store", store.to_str().expect("utf8")])
-        .output()
-        .expect("prepare");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ds = gear_piles(dir.path(), 3, "3..4", 8, &[]);
+    let store = gear_store(dir.path());
     let ring = dir.path().join("blackbox");
     let pty = PtyPair::start(dir.path());
     let cfg = dir.path().join("zerobp.toml");

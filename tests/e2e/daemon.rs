@@ -137,6 +137,34 @@ pub(crate) fn plc(device: &Path, args: &[&str]) -> (Vec<serde_json::Value>, serd
     (lines, summary)
 }
 
+/// The shared gear prepared into `dir/store`; the store.
+pub(crate) fn gear_store(dir: &Path) -> PathBuf {
+    let store = dir.join("store");
+    let gear = shared_part("sileane/gear.stl");
+    let o = zerobp()
+        .args(["cad", "prepare", gear.to_str().expect("utf8"), "--store", store.to_str().expect("utf8")])
+        .output()
+        .expect("prepare");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    store
+}
+
+/// `images` small (320×256) synthetic piles of `count` gears at
+/// `dir/frames`, with `extra` synth options; the dataset.
+pub(crate) fn gear_piles(dir: &Path, images: u32, count: &str, seed: u64, extra: &[&str]) -> PathBuf {
+    let ds = dir.join("frames");
+    let gear = shared_part("sileane/gear.stl");
+    let o = zerobp()
+        .args(["--log", "warn", "synth", "--out", ds.to_str().expect("utf8"), "--part", gear.to_str().expect("utf8")])
+        .args(["--images", &images.to_string(), "--count", count, "--seed", &seed.to_string()])
+        .args(["--width", "320", "--height", "256", "--focal", "270.774", "--threads", "1"])
+        .args(extra)
+        .output()
+        .expect("synth");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    ds
+}
+
 /// A small depth frame (a flat table at 800 mm) the exec camera copies.
 pub(crate) fn write_flat_frame(dir: &Path) {
     std::fs::create_dir_all(dir).expect("dir");
@@ -193,13 +221,7 @@ base_from_camera = "{}"
 #[test]
 fn sim_camera_trigger_gets_a_pose_with_its_seq() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = dir.path().join("store");
-    let gear = shared_part("sileane/gear.stl");
-    let o = zerobp()
-        .args(["cad", "prepare", gear.to_str().expect("utf8"), "--store", store.to_str().expect("utf8")])
-        .output()
-        .expect("prepare");
-    assert!(o.status.success());
+    let store = gear_store(dir.path());
     let pty = PtyPair::start(dir.path());
     let cfg = dir.path().join("zerobp.toml");
     std::fs::write(

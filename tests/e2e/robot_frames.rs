@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use super::daemon::{Daemon, PtyPair, plc};
-use super::{shared_part, zerobp};
+use super::daemon::{Daemon, PtyPair, gear_piles, gear_store, plc};
+use super::zerobp;
 
 /// A pose file as the hand-eye calibration writes it (`mode`, `transform`,
 /// the table); mm and w, x, y, z.
@@ -75,13 +75,7 @@ fn assert_same_grasp(a: &[f64; 7], b: &[f64; 7], what: &str) {
 #[test]
 fn eye_in_hand_composes_the_flange_pose_of_the_trigger_or_the_config() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let gear = shared_part("sileane/gear.stl");
-    let store = dir.path().join("store");
-    let o = zerobp()
-        .args(["cad", "prepare", gear.to_str().expect("utf8"), "--store", store.to_str().expect("utf8")])
-        .output()
-        .expect("prepare");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    gear_store(dir.path());
     // The camera 100 mm out on the flange, turned 90° about the flange's z;
     // the flange 900 mm over the base, pointing down. The wire carries the
     // flange pose in f32: these values are exact there.
@@ -150,21 +144,8 @@ fn recorded_box(ds: &Path, shift_mm: f64) -> (String, String) {
 #[test]
 fn a_configured_bin_is_used_and_a_moved_one_is_no_pick_bin_not_found() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let gear = shared_part("sileane/gear.stl");
-    let ds = dir.path().join("frames");
-    let o = zerobp()
-        .args(["--log", "warn", "synth", "--out", ds.to_str().expect("utf8"), "--part", gear.to_str().expect("utf8")])
-        .args(["--images", "2", "--count", "4..5", "--seed", "5", "--width", "320", "--height", "256"])
-        .args(["--focal", "270.774", "--camera-jitter-deg", "0", "--threads", "1"])
-        .output()
-        .expect("synth");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let store = dir.path().join("store");
-    let o = zerobp()
-        .args(["cad", "prepare", gear.to_str().expect("utf8"), "--store", store.to_str().expect("utf8")])
-        .output()
-        .expect("prepare");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ds = gear_piles(dir.path(), 2, "4..5", 5, &["--camera-jitter-deg", "0"]);
+    let store = gear_store(dir.path());
     let inner: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ds.join("test/000001/scene_bin.json")).expect("scene_bin.json"))
             .expect("json");
