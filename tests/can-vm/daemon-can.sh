@@ -88,6 +88,10 @@ round() {
   "$BIN" plc --can vcan0 $flags --count 3 --first-seq 1 --json --timeout-ms 30000 \
     > "$W/$mode-plc.jsonl" 2> "$W/$mode-plc.err" \
     || fail "$mode: zerobp plc exit $?: $(cat "$W/$mode-plc.err"; dmesg | tail -n 3)"
+  # the eye-in-hand trigger (classic: 8 segments at base + 6, through the
+  # daemon's kernel filter; FD: one frame), while candump still logs the bus
+  "$BIN" plc --can vcan0 $flags --flange=350,0,900,0,1,0,0 --count 1 --first-seq 200 --json --timeout-ms 30000 \
+    > "$W/$mode-plc-at.jsonl" 2>> "$W/$mode-plc.err" || fail "$mode: zerobp plc --flange: exit $?"
   # pull the plug, then plug it back: the daemon re-opens
   if [ "$mode" = fd ]; then
     ip link del vcan0
@@ -104,10 +108,6 @@ round() {
   wait_log "$log" "link up" 2 30
   "$BIN" plc --can vcan0 $flags --count 1 --first-seq 100 --json --timeout-ms 30000 \
     > "$W/$mode-plc-after.jsonl" 2>> "$W/$mode-plc.err" || fail "$mode: zerobp plc after re-open: exit $?"
-  # the eye-in-hand trigger (classic: 8 segments at base + 6, through the
-  # daemon's kernel filter; FD: one frame)
-  "$BIN" plc --can vcan0 $flags --flange=350,0,900,0,1,0,0 --count 1 --first-seq 200 --json --timeout-ms 30000 \
-    > "$W/$mode-plc-at.jsonl" 2>> "$W/$mode-plc.err" || fail "$mode: zerobp plc --flange: exit $?"
   kill -TERM "$d_pid"; wait "$d_pid" || fail "$mode: daemon exit status $? on SIGTERM"
   kill -TERM "$cd_pid" 2>/dev/null; wait "$cd_pid" 2>/dev/null
   return 0

@@ -245,7 +245,7 @@ fn vcan_check() {
             daemon_hb_before_trigger >= 2,
             "{mode}: {daemon_hb_before_trigger} daemon heartbeats before the trigger"
         );
-        for s in [1, 2, 3] {
+        for s in [1, 2, 3, 200] {
             assert!(
                 seqs.contains(&s) && acks.contains(&s),
                 "{mode}: seq {s} not acked and answered on the bus: {seqs:?}"
