@@ -90,6 +90,7 @@ sleep 1
 # seconds since the first trigger, VmRSS kB, VmHWM kB, open fds, threads).
 t0=""
 sample() {
+  sleep 1   # the black box writes the last cycle after its reply: let it finish
   kill -0 "$daemon_pid" 2>/dev/null || { echo "error: the daemon died (see $work/daemon.log)" >&2; tail -5 "$work/daemon.log" >&2; exit 1; }
   local st rss hwm thr fds el
   st=$(<"/proc/$daemon_pid/status")
