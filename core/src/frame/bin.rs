@@ -130,6 +130,13 @@ const MAX_BEHIND: f64 = 0.2;
 pub const SHIFT_SEARCH_M: f64 = 0.06;
 
 impl BinCheck {
+    /// The check of per-surface `counts` (floor, walls −x, +x, −y, +y),
+    /// before any shift is looked for.
+    fn of(counts: [SurfaceCheck; 5], tolerance_m: f64) -> Self {
+        let [floor, walls @ ..] = counts;
+        Self { floor, walls, tolerance_m, shift_m: None }
+    }
+
     const NAMES: [&'static str; 5] = ["floor", "wall -x", "wall +x", "wall -y", "wall +y"];
 
     fn surfaces(&self) -> [&SurfaceCheck; 5] {
@@ -205,8 +212,7 @@ pub fn check_bin(frame: &DepthFrame, bin: &BinBox, tolerance_m: f64, params: &Bi
     }
     let edge = tolerance_m.max(params.wall_margin_m);
     let (counts, _) = surface_counts(&points, bin, tolerance_m, edge);
-    let mut check =
-        BinCheck { floor: counts[0], walls: [counts[1], counts[2], counts[3], counts[4]], tolerance_m, shift_m: None };
+    let mut check = BinCheck::of(counts, tolerance_m);
     if check.in_place() {
         return check;
     }
@@ -234,7 +240,7 @@ pub fn check_bin(frame: &DepthFrame, bin: &BinBox, tolerance_m: f64, params: &Bi
         }
     }
     let (at, _) = surface_counts(&points, &shifted(best.0), tolerance_m, edge);
-    let moved = BinCheck { floor: at[0], walls: [at[1], at[2], at[3], at[4]], tolerance_m, shift_m: None };
+    let moved = BinCheck::of(at, tolerance_m);
     if moved.in_place() {
         check.shift_m = Some(best.0);
     }

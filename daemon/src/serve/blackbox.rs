@@ -32,9 +32,9 @@ use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::geometry::camera::Intrinsics;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_pipeline::{PickSettings, PickablePart, PipelineParams, Recall};
-use zerobp_protocol::{PoseMm, Status};
+use zerobp_protocol::PoseMm;
 
-use crate::serve::cycle::Outcome;
+use crate::serve::cycle::{Outcome, Reply};
 
 /// Split of the ring's BOP layout.
 pub const SPLIT: &str = "test";
@@ -68,15 +68,7 @@ pub struct RecordedOutcome {
 
 impl RecordedOutcome {
     pub fn of(o: &Outcome) -> Self {
-        let (status, grasp, score, candidates, text) = match o {
-            Outcome::Pick { grasp, score, candidates } => {
-                (Status::Ok, Some(*grasp), *score, *candidates, String::new())
-            }
-            Outcome::NoPick { reason, candidates, text } => {
-                (Status::NoPick(*reason), None, 0.0, *candidates, text.clone())
-            }
-            Outcome::Fault { code, text } => (Status::Fault(*code), None, 0.0, 0, text.clone()),
-        };
+        let Reply { status, grasp, score, candidates, text } = o.clone().reply();
         Self { status: status.to_string(), code: status.code(), grasp, score, candidates, text }
     }
 }
@@ -353,9 +345,7 @@ impl Ring {
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    zerobp_cad::store::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn dir_bytes(dir: &Path) -> u64 {

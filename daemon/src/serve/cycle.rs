@@ -85,6 +85,33 @@ pub enum Outcome {
     Fault { code: FaultCode, text: String },
 }
 
+/// What an [`Outcome`] puts in the Result (and the Fault text).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reply {
+    pub status: Status,
+    pub grasp: Option<PoseMm>,
+    pub score: f32,
+    pub candidates: u16,
+    pub text: String,
+}
+
+impl Outcome {
+    /// The Result's fields: a grasp and a score only with a pick.
+    pub fn reply(self) -> Reply {
+        match self {
+            Outcome::Pick { grasp, score, candidates } => {
+                Reply { status: Status::Ok, grasp: Some(grasp), score, candidates, text: String::new() }
+            }
+            Outcome::NoPick { reason, candidates, text } => {
+                Reply { status: Status::NoPick(reason), grasp: None, score: 0.0, candidates, text }
+            }
+            Outcome::Fault { code, text } => {
+                Reply { status: Status::Fault(code), grasp: None, score: 0.0, candidates: 0, text }
+            }
+        }
+    }
+}
+
 /// An input to the controller.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Input {
@@ -368,15 +395,7 @@ impl Controller {
             }
             WorkerReport::Done { outcome, .. } => {
                 self.running = None;
-                let (status, grasp, score, cands, text) = match outcome {
-                    Outcome::Pick { grasp, score, candidates } => {
-                        (Status::Ok, Some(grasp), score, candidates, String::new())
-                    }
-                    Outcome::NoPick { reason, candidates, text } => {
-                        (Status::NoPick(reason), None, 0.0, candidates, text)
-                    }
-                    Outcome::Fault { code, text } => (Status::Fault(code), None, 0.0, 0, text),
-                };
+                let Reply { status, grasp, score, candidates: cands, text } = outcome.reply();
                 self.reply(
                     now,
                     seq,
