@@ -161,6 +161,8 @@ pub enum IcpError {
     EmptyCloud { which: &'static str },
     #[error("target has {points} points but {normals} normals")]
     NormalsMismatch { points: usize, normals: usize },
+    #[error("target has {points} points but its k-d tree indexes {tree}")]
+    TreeMismatch { points: usize, tree: usize },
     #[error(
         "{found} correspondences within {max_correspondence_m} m at the initial pose, at least {required} required"
     )]
@@ -175,19 +177,53 @@ pub enum IcpError {
 pub struct PlaneTarget<'a> {
     points: &'a [Point3<f64>],
     normals: &'a [Vector3<f64>],
-    tree: KdTree3,
+    tree: TargetTree<'a>,
+}
+
+/// The target's k-d tree: built for it, or one the caller already holds
+/// over the same points (a prepared model's).
+#[derive(Debug)]
+enum TargetTree<'a> {
+    Owned(KdTree3),
+    Borrowed(&'a KdTree3),
 }
 
 impl<'a> PlaneTarget<'a> {
     /// `points`: M×3 and `normals`: M unit vectors, target frame, metres.
     pub fn new(points: &'a [Point3<f64>], normals: &'a [Vector3<f64>]) -> Result<Self, IcpError> {
+        Self::check(points, normals)?;
+        Ok(Self { points, normals, tree: TargetTree::Owned(KdTree3::new(points)) })
+    }
+
+    /// [`Self::new`] with `tree`, already built over exactly `points` (a
+    /// model's, reused by every registration instead of built per run).
+    pub fn with_tree(
+        points: &'a [Point3<f64>],
+        normals: &'a [Vector3<f64>],
+        tree: &'a KdTree3,
+    ) -> Result<Self, IcpError> {
+        Self::check(points, normals)?;
+        if tree.len() != points.len() {
+            return Err(IcpError::TreeMismatch { points: points.len(), tree: tree.len() });
+        }
+        Ok(Self { points, normals, tree: TargetTree::Borrowed(tree) })
+    }
+
+    fn check(points: &[Point3<f64>], normals: &[Vector3<f64>]) -> Result<(), IcpError> {
         if points.is_empty() {
             return Err(IcpError::EmptyCloud { which: "target" });
         }
         if points.len() != normals.len() {
             return Err(IcpError::NormalsMismatch { points: points.len(), normals: normals.len() });
         }
-        Ok(Self { points, normals, tree: KdTree3::new(points) })
+        Ok(())
+    }
+
+    fn tree(&self) -> &KdTree3 {
+        match &self.tree {
+            TargetTree::Owned(t) => t,
+            TargetTree::Borrowed(t) => t,
+        }
     }
 }
 
@@ -203,7 +239,7 @@ fn evaluate(source: &[Point3<f64>], target: &PlaneTarget<'_>, pose: &Rigid3, p: 
     let mut pairs = Vec::with_capacity(source.len());
     for (i, s) in source.iter().enumerate() {
         let x = pose * s;
-        match target.tree.nearest(&x) {
+        match target.tree().nearest(&x) {
             Some(nb) if nb.distance <= p.max_correspondence_m => {
                 let r = (x - target.points[nb.index]).dot(&target.normals[nb.index]);
                 cost += p.kernel.loss(r.abs().min(p.max_correspondence_m));
@@ -411,6 +447,25 @@ mod tests {
                 prop_assert!(report.final_cost() <= report.initial_cost());
             }
         }
+    }
+
+    #[test]
+    fn a_borrowed_tree_gives_the_same_result_and_must_fit_the_points() {
+        let (source, target, d) = setup();
+        let own = PlaneTarget::new(&target.points, &target.normals).expect("valid");
+        let tree = KdTree3::new(&target.points);
+        let borrowed = PlaneTarget::with_tree(&target.points, &target.normals, &tree).expect("valid");
+        let start = offset([0.05, 0.0, 0.02], [0.002, 0.0, 0.0]);
+        let params = IcpParams::for_diameter(d);
+        assert_eq!(
+            icp_point_to_plane(&source, &own, &start, &params),
+            icp_point_to_plane(&source, &borrowed, &start, &params)
+        );
+        let other = KdTree3::new(&target.points[1..]);
+        assert_eq!(
+            PlaneTarget::with_tree(&target.points, &target.normals, &other).map(|_| ()),
+            Err(IcpError::TreeMismatch { points: target.points.len(), tree: target.points.len() - 1 })
+        );
     }
 
     #[test]

@@ -583,7 +583,7 @@ pub fn refine_hypotheses(
 ) -> Vec<Refined> {
     let IcpStarts { coarse: icp_starts, fine: fine_starts } = starts;
     let thr = inlier_m;
-    let Ok(target) = PlaneTarget::new(model.points, model.normals) else { return Vec::new() };
+    let Ok(target) = PlaneTarget::with_tree(model.points, model.normals, model.tree) else { return Vec::new() };
     let icp_params = IcpParams { max_correspondence_m: 3.0 * thr, ..IcpParams::for_diameter(diameter_m) };
     let icp_coarse = IcpParams {
         max_correspondence_m: 0.15 * diameter_m,
