@@ -1184,18 +1184,21 @@ fn rank(strategy: &PickStrategy, clearance_cap_m: f64, depth_ref: f64, r: Ranked
 }
 
 /// The highest [`PickChoice::rank`] any grasp on a part whose surface lies
-/// at most `highest_m` above the floor of `bin` can reach: its grasp point
-/// and centroid at that height, the best score (1), full clearance, the
-/// first priority. (The weighted rank's weights are taken as given; a
-/// negative weight counts as zero.) A pick-first cycle stops registering
-/// once a feasible grasp ranks at least this for every part not yet
-/// registered.
-pub fn rank_bound(params: &PickParams, bin: &BinBox, highest_m: f64) -> f64 {
+/// at most `highest_m` above the floor of `bin` and whose pose scores at
+/// most `max_score` can reach: its grasp point and centroid at that
+/// height, that score, full clearance, the first priority. (The weighted
+/// rank's weights are taken as given; a negative weight counts as zero.)
+/// With `max_score` 1 it bounds every pose; a pick-first cycle stops
+/// registering once a feasible grasp ranks at least this for every part
+/// not yet registered.
+pub fn rank_bound(params: &PickParams, bin: &BinBox, highest_m: f64, max_score: f64) -> f64 {
     match params.strategy {
         PickStrategy::HighestPart | PickStrategy::HighestGrasp => highest_m,
-        PickStrategy::BestScore => 1.0,
+        PickStrategy::BestScore => max_score,
         PickStrategy::Weighted { height, score, clearance, .. } => {
-            height.max(0.0) * highest_m / depth_reference(bin.inner_m[2]) + score.max(0.0) + clearance.max(0.0)
+            height.max(0.0) * highest_m / depth_reference(bin.inner_m[2])
+                + score.max(0.0) * max_score
+                + clearance.max(0.0)
         }
     }
 }

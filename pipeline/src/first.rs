@@ -34,7 +34,9 @@ use zerobp_core::grasp::{
 
 use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
-use crate::passes::{Candidate, explained, kept, par_map, register_pixels, remainders_of, split_pieces};
+use crate::passes::{
+    Candidate, explained, kept, par_map, pixel_points, register_unsearched, remainders_of, rescue, split_pieces,
+};
 use crate::recall::Recalled;
 
 /// A segment's pickability before registration.
@@ -171,6 +173,12 @@ pub struct FirstResult {
     pub fragments: usize,
     /// The cycle answered on the bound, before the queue or budget ran out.
     pub stopped_on_bound: bool,
+    /// Poses searched around ([`crate::passes::rescue`]) after nothing
+    /// else picked.
+    pub searched: usize,
+    /// Registrations done when the chosen pose was found (0: a recalled
+    /// pose); the rest were spent making sure nothing ranked higher.
+    pub found_after: Option<usize>,
 }
 
 /// The best pick so far and what the grasp checks saw.
@@ -255,6 +263,8 @@ pub fn pick_first(
     let stride = params.reuse.pixel_stride.max(1);
     let mut poses: Vec<(Rigid3, f64)> = Vec::new();
     let mut sources: Vec<Vec<u32>> = Vec::new();
+    // Registrations done when each pose was found (0: recalled).
+    let mut found_at: Vec<usize> = Vec::new();
     let mut tried = Tried::default();
     // The recalled poses first: re-verified on this frame, they need no
     // registration; their parts' segments are fragments below.
@@ -263,6 +273,7 @@ pub fn pick_first(
         for (pose, score, pixels) in &r.poses {
             poses.push((*pose, *score));
             sources.push(pixels.clone());
+            found_at.push(0);
         }
         let keep = kept(&poses, model, params);
         tried.check(&poses, keep.into_iter(), part, scene, pick);
@@ -270,6 +281,10 @@ pub fn pick_first(
     let deferred_at_start = deferred.len();
     let (mut registrations, mut fragments) = (0usize, 0usize);
     let mut stopped_on_bound = false;
+    // Poses that failed verification, with their segment's pixels: searched
+    // around only when nothing else picks (the search is as costly as a
+    // registration and its poses are picked only at a high verification).
+    let mut to_search: Vec<(Vec<u32>, (Rigid3, f64))> = Vec::new();
     while registrations < budget && !should_stop() {
         // A waiting segment mostly explained by a believable pose is that
         // part's fragment.
@@ -298,8 +313,16 @@ pub fn pick_first(
         if let Some((b, _)) = &tried.best {
             let bound = queue
                 .iter()
-                .map(|wt| rank_bound(&pick.params, bin, wt.prior.top_m + pf.height_allowance_m))
+                .map(|wt| rank_bound(&pick.params, bin, wt.prior.top_m + pf.height_allowance_m, pf.waiting_score))
                 .fold(f64::NEG_INFINITY, f64::max);
+            tracing::debug!(
+                rank = b.rank,
+                bound,
+                score = b.score,
+                waiting = queue.len(),
+                registrations,
+                "pick-first bound"
+            );
             if b.rank >= bound {
                 stopped_on_bound = true;
                 break;
@@ -307,12 +330,15 @@ pub fn pick_first(
         }
         let n = pf.wave.max(1).min(queue.len()).min(budget - registrations);
         let wave: Vec<Waiting> = queue.drain(..n).collect();
-        let reg = |wt: &Waiting| register_pixels(df, &wt.seg.pixels, model, params);
+        let reg = |wt: &Waiting| register_unsearched(df, &wt.seg.pixels, model, params);
         let results = par_map(&wave, threads, should_stop, &reg);
         registrations += results.iter().filter(|r| r.is_some()).count();
         let mut fresh: Vec<(Rigid3, f64, Vec<u32>)> = Vec::new();
         for (wt, r) in wave.into_iter().zip(results) {
-            match r {
+            if let Some(u) = r.filter(|u| u.needs_search) {
+                to_search.push((wt.seg.pixels.clone(), u.found));
+            }
+            match r.map(|u| u.found) {
                 Some((pose, score)) if score >= sp.failed_score || wt.derived => {
                     if score >= sp.believable_score {
                         for c in remainders_of(df, &wt.seg.pixels, &pose, model, params) {
@@ -335,6 +361,26 @@ pub fn pick_first(
         for (pose, score, pixels) in fresh {
             poses.push((pose, score));
             sources.push(pixels.iter().step_by(stride).copied().collect());
+            found_at.push(registrations);
+        }
+        let keep = kept(&poses, model, params);
+        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
+    }
+    let mut searched = 0;
+    if tried.best.is_none() && !to_search.is_empty() && !should_stop() {
+        let search = |(pixels, found): &(Vec<u32>, (Rigid3, f64))| {
+            let better = rescue(df, &pixel_points(df, pixels), model, *found, params);
+            Some((better.1 > found.1).then_some(better))
+        };
+        let results = par_map(&to_search, threads, should_stop, &search);
+        searched = results.iter().filter(|r| r.is_some()).count();
+        let start = poses.len();
+        for ((pixels, _), r) in to_search.into_iter().zip(results) {
+            if let Some(Some(pose)) = r {
+                poses.push(pose);
+                sources.push(pixels.iter().step_by(stride).copied().collect());
+                found_at.push(registrations);
+            }
         }
         let keep = kept(&poses, model, params);
         tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
@@ -345,6 +391,7 @@ pub fn pick_first(
         keep.iter().map(|&k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
     let mut pixels: Vec<Vec<u32>> = keep.iter().map(|&k| std::mem::take(&mut sources[k])).collect();
     let Tried { best, rejections, considered, checked } = tried;
+    let found_after = best.as_ref().map(|(_, k)| found_at[*k]);
     let choice = match best {
         Some((mut c, k)) => {
             let chosen = Candidate { camera_from_model: poses[k].0, score: poses[k].1 };
@@ -379,6 +426,8 @@ pub fn pick_first(
         deferred = deferred_at_start,
         left = queue.len() + deferred.len(),
         stopped_on_bound,
+        searched,
+        found_after,
         "pick-first cycle"
     );
     FirstResult {
@@ -392,6 +441,8 @@ pub fn pick_first(
         left_waiting: queue.len() + deferred.len(),
         fragments,
         stopped_on_bound,
+        searched,
+        found_after,
     }
 }
 
@@ -432,6 +483,7 @@ mod tests {
     use crate::pick::auto_suction;
     use crate::recall::{Recall, recheck};
     use crate::testkit::{Oracle, model_of, render};
+    use zerobp_core::frame::verify::verify_pose;
 
     /// Five 60 × 40 × 8 mm plates lying flat in a bin 0.5 m under the
     /// camera: four on the floor, one `lift_m` higher in the middle.
@@ -651,6 +703,73 @@ mod tests {
         assert!(r.choice.is_ok(), "{r:?}");
         assert!(!r.stopped_on_bound, "no waiting part can be ruled out: {r:?}");
         assert_eq!((r.registrations, r.candidates.len()), (5, 5), "{r:?}");
+    }
+
+    #[test]
+    fn a_lower_waiting_score_answers_after_the_first_wave() {
+        // A flat pile: no waiting plate can be ruled out (above) while any
+        // could score 1. The first wave's pick scores 1 with 12 of the
+        // clearance's 30 mm (rank 1.11); taking a waiting pose to score at
+        // most 0.8 (bound 1.09 with full clearance), it stands.
+        let p = pile(0.0);
+        let mut params = PipelineParams::default();
+        params.pick_first.waiting_score = 0.8;
+        let r = run(&p, &params);
+        assert!(r.stopped_on_bound, "{r:?}");
+        assert_eq!((r.registrations, r.found_after), (params.pick_first.wave, Some(params.pick_first.wave)), "{r:?}");
+        assert!(p.truths.iter().any(|t| same(t, &picked_pose(&r))), "{}", brief(&r));
+    }
+
+    /// The oracle, except that part `k` comes back turned a quarter about
+    /// its own vertical: a pose in the right place, turned wrong.
+    #[derive(Debug)]
+    struct TurnedOne {
+        oracle: Oracle,
+        k: usize,
+    }
+
+    impl zerobp_core::registration::pac::Registrar for TurnedOne {
+        fn name(&self) -> &str {
+            "turned oracle"
+        }
+        fn register(
+            &self,
+            pts: &[Point3<f64>],
+        ) -> Result<zerobp_core::registration::pac::PacResult, zerobp_core::registration::pac::RegistrationError>
+        {
+            let mut r = self.oracle.register(pts)?;
+            if same(&r.camera_from_model, &self.oracle.truths[self.k]) {
+                r.camera_from_model *= Rigid3::rotation(Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2));
+            }
+            Ok(r)
+        }
+    }
+
+    fn turned(mut p: Pile, k: usize) -> Pile {
+        let full_view = p.segs.iter().map(|s| s.pixels.len()).collect();
+        let oracle = Oracle { truths: p.truths.clone(), centroid_in_model: Point3::origin(), full_view };
+        p.part.part.registrar = Box::new(TurnedOne { oracle, k });
+        p
+    }
+
+    #[test]
+    fn a_pose_that_fails_is_searched_around_only_when_nothing_else_picks() {
+        // One plate, registered turned: it fails verification, nothing
+        // picks, so the search turns it back and that pose is picked.
+        let p = turned(pile_at(vec![at(0.0, 0.0, 0.0, 0.3)]), 0);
+        let r = run(&p, &PipelineParams::default());
+        assert_eq!((r.registrations, r.searched), (1, 1), "{}", brief(&r));
+        let pose = picked_pose(&r);
+        let tol = PipelineParams::default().verify.tol_m(p.part.part.diameter_m);
+        let v = verify_pose(&p.df, &p.part.part.points, &p.part.part.normals, &pose, tol);
+        assert!(v.score > 0.9, "the searched pose lies on the plate: {v:?}");
+        assert_eq!(r.found_after, Some(1));
+        // Beside a plate that registers right, the turned one is not
+        // searched: the other is picked.
+        let p = turned(pile_at(vec![at(-0.05, 0.0, 0.0, 0.3), at(0.05, 0.0, 0.0, 0.0)]), 0);
+        let r = run(&p, &PipelineParams::default());
+        assert_eq!((r.registrations, r.searched), (2, 0), "{}", brief(&r));
+        assert!(same(&picked_pose(&r), &p.truths[1]), "{}", brief(&r));
     }
 
     #[test]

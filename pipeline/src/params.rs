@@ -240,6 +240,13 @@ pub struct PickFirst {
     pub prior_exposure: f64,
     pub prior_size: f64,
     pub prior_walls: f64,
+    /// The score a waiting segment's pose is taken to reach at best in the
+    /// rank bound ([`zerobp_core::grasp::rank_bound`]). At 1 the bound
+    /// holds for every pose, and a found pick (scores of right poses lie
+    /// between 0.2 and 0.9) stops the cycle only when it lies well above
+    /// every waiting segment; below 1 the cycle answers sooner, trusting
+    /// that no waiting pose verifies better than this.
+    pub waiting_score: f64,
 }
 
 impl Default for PickFirst {
@@ -252,6 +259,7 @@ impl Default for PickFirst {
             prior_exposure: 0.5,
             prior_size: 0.25,
             prior_walls: 0.25,
+            waiting_score: 1.0,
         }
     }
 }

@@ -74,7 +74,7 @@ pub fn resolve_near_symmetry(
         let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
         v.score * on_model
     };
-    let Ok(target) = PlaneTarget::new(&model.points, &model.normals) else { return pose };
+    let Ok(target) = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree) else { return pose };
     // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
     // against 0.484 AR on the dev suite) at 45 % of the ICP time.
     let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(points, tw.icp_voxel_frac * model.diameter_m) else {
@@ -106,16 +106,44 @@ pub fn register_pixels(
     model: &PartModel,
     params: &PipelineParams,
 ) -> Option<(Rigid3, f64)> {
-    let pts: Vec<Point3<f64>> = pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect();
+    let r = register_unsearched(df, pixels, model, params)?;
+    if !r.needs_search {
+        return Some(r.found);
+    }
+    Some(rescue(df, &pixel_points(df, pixels), model, r.found, params))
+}
+
+/// A registration before any search around it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Unsearched {
+    /// (camera_from_model, score), twins resolved.
+    pub found: (Rigid3, f64),
+    /// It verified below `verify.rescue_below`: [`rescue`] may find better.
+    pub needs_search: bool,
+}
+
+/// [`register_pixels`] without the search around a failed pose: the
+/// pick-first cycle searches only when nothing else picks.
+pub fn register_unsearched(
+    df: &DepthFrame,
+    pixels: &[u32],
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Option<Unsearched> {
+    let pts = pixel_points(df, pixels);
     let r = model.registrar.register(&pts).ok()?;
     let pose = resolve_near_symmetry(df, &pts, model, r.camera_from_model, params);
     let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
-    let found = (pose, v.score * r.inlier_fraction.sqrt());
-    if v.score >= params.verify.rescue_below {
-        return Some(found);
-    }
-    Some(rescue(df, &pts, model, found, params))
+    Some(Unsearched {
+        found: (pose, v.score * r.inlier_fraction.sqrt()),
+        needs_search: v.score < params.verify.rescue_below,
+    })
+}
+
+/// The measured points of `pixels` (camera frame).
+pub fn pixel_points(df: &DepthFrame, pixels: &[u32]) -> Vec<Point3<f64>> {
+    pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect()
 }
 
 /// The search around a pose that failed verification (`found`: the pose

@@ -122,6 +122,10 @@ pub struct FramePick {
     /// Pick-first: the cycle answered on the rank bound with segments
     /// still waiting (they could not have given a better grasp).
     pub stopped_on_bound: bool,
+    /// Pick-first: poses searched around after nothing else picked.
+    pub searched: usize,
+    /// Pick-first: registrations done when the chosen pose was found.
+    pub found_after: Option<usize>,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
     /// Poses of the last cycle re-verified on this frame and offered.
@@ -174,6 +178,8 @@ pub fn pick_in_frame(
         found: 0,
         registrations: 0,
         stopped_on_bound: false,
+        searched: 0,
+        found_after: None,
         outcome: Err(NoPick { reason, hurdle: None, text }),
         reused: 0,
         recall: None,
@@ -192,7 +198,7 @@ pub fn pick_in_frame(
         det.roi.iter().enumerate().filter(|(_, r)| **r).filter_map(|(i, _)| df.point_at(i)).collect();
     let scene_points = voxel_subsample(&roi_points, 0.003).map(|v| v.points).unwrap_or(roi_points);
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
-    let (mut reused, mut recall) = (0, None);
+    let (mut reused, mut recall, mut searched, mut found_after) = (0, None, 0, None);
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
         let recalled = match frame.last {
             Some(last) if params.reuse.enabled => {
@@ -204,6 +210,8 @@ pub fn pick_in_frame(
         let r = pick_first(df, &segs, &det.bin, &scene, part, params, pick, recalled.as_ref(), should_stop);
         on_stage(Stage::Registered);
         reused = r.reused;
+        searched = r.searched;
+        found_after = r.found_after;
         if params.reuse.enabled {
             let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
             // Only poses that could be picked are worth re-verifying.
@@ -268,6 +276,8 @@ pub fn pick_in_frame(
         found,
         registrations,
         stopped_on_bound,
+        searched,
+        found_after,
         outcome,
         reused,
         recall,

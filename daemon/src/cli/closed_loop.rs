@@ -105,6 +105,8 @@ pub struct Summary {
     /// Poses of the previous trigger re-verified and offered, per trigger.
     pub reused_mean: f64,
     pub bound_stops: u32,
+    /// Poses searched around per trigger (only when nothing else picked).
+    pub searched_mean: f64,
     pub bins: Vec<BinRun>,
 }
 
@@ -149,7 +151,7 @@ pub fn run_cell(
         ..Summary::default()
     };
     let (mut vision_ms, mut capture_ms) = (Vec::new(), Vec::new());
-    let (mut registrations, mut reused) = (Vec::new(), Vec::new());
+    let (mut registrations, mut reused, mut searched) = (Vec::new(), Vec::new(), Vec::new());
     let (mut triggers_until_2, mut good_until_2) = (0u32, 0u32);
     let mut cleared = Vec::new();
     for b in 0..a.bins {
@@ -185,6 +187,7 @@ pub fn run_cell(
             vision_ms.push(ms);
             registrations.push(result.registrations as f64);
             reused.push(result.reused as f64);
+            searched.push(result.searched as f64);
             summary.bound_stops += u32::from(result.stopped_on_bound);
             let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let (good, status) = match &result.outcome {
@@ -241,13 +244,15 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations, {} reused, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
                 left,
                 result.registrations,
+                result.found_after.map(|n| format!(" (the pick found after {n})")).unwrap_or_default(),
                 result.reused,
+                result.searched,
                 result.segments,
                 if result.stopped_on_bound { " (pick-first bound)" } else { "" },
                 capture_ms.last().copied().unwrap_or(0.0)
@@ -266,6 +271,7 @@ pub fn run_cell(
     summary.capture_ms_p50 = percentile(&capture_ms, 0.5);
     summary.registrations_mean = registrations.iter().sum::<f64>() / registrations.len().max(1) as f64;
     summary.reused_mean = reused.iter().sum::<f64>() / reused.len().max(1) as f64;
+    summary.searched_mean = searched.iter().sum::<f64>() / searched.len().max(1) as f64;
     Ok(summary)
 }
 

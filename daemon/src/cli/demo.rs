@@ -77,6 +77,12 @@ pub struct DemoArgs {
     /// false` in the pipeline's parameters).
     #[arg(long, requires = "closed_loop")]
     no_reuse: bool,
+    /// Closed loop: the method's tunables (TOML, as `zerobp estimate
+    /// --params` and the daemon's `estimator.params` read them); the
+    /// registration budget stays the daemon's, and `--full-frame` and
+    /// `--no-reuse` still apply.
+    #[arg(long, requires = "closed_loop")]
+    params: Option<PathBuf>,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -117,15 +123,14 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         prepared.model.body.diameter_m * 1e3
     );
     if a.closed_loop {
-        let params = zerobp_pipeline::PipelineParams {
-            budget: crate::serve::worker::serving_budget(crate::serve::config::CycleConfig::default().max_instances),
-            pick_first: zerobp_pipeline::params::PickFirst {
-                enabled: !a.full_frame,
-                ..zerobp_pipeline::params::PickFirst::default()
-            },
-            reuse: zerobp_pipeline::params::Reuse { enabled: !a.no_reuse, ..zerobp_pipeline::params::Reuse::default() },
-            ..zerobp_pipeline::PipelineParams::default()
+        let mut params = match &a.params {
+            Some(path) => crate::parts::read_pipeline_params(path)?,
+            None => zerobp_pipeline::PipelineParams::default(),
         };
+        params.budget =
+            crate::serve::worker::serving_budget(crate::serve::config::CycleConfig::default().max_instances);
+        params.pick_first.enabled &= !a.full_frame;
+        params.reuse.enabled &= !a.no_reuse;
         let mut settings = zerobp_pipeline::PickSettings::default();
         settings.params.surface_check = !a.no_surface_check;
         let loaded = crate::serve::worker::load_part(&store, &name, "suction", &params, None)?;
