@@ -198,6 +198,13 @@ pub struct Verify {
     pub rescue_discount: f64,
 }
 
+impl Twins {
+    /// The twin judge's agreement tolerance for a part of `diameter_m`.
+    pub fn judge_tol_m(&self, diameter_m: f64) -> f64 {
+        (self.judge_tol_frac * diameter_m).max(self.judge_tol_min_m)
+    }
+}
+
 impl Default for Verify {
     fn default() -> Self {
         Self {

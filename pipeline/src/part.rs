@@ -10,7 +10,7 @@ use std::sync::Arc;
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use zerobp_core::geometry::mesh::TriMesh;
-use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::spatial::{KdTree3, RadiusGrid};
 use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns};
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::grasp::{Gripper, PickModel, PickParams};
@@ -140,6 +140,10 @@ pub struct PartModel {
     pub dense_points: Vec<Point3<f64>>,
     pub dense_normals: Vec<Vector3<f64>>,
     pub dense_tree: KdTree3,
+    /// The dense samples again, for the twin judge's count at its
+    /// tolerance ([`crate::params::Twins::judge_tol_m`]): the same answers
+    /// as `dense_tree`'s, faster.
+    pub dense_grid: RadiusGrid,
     /// Rotations (`model_from_model`) that map most of the surface onto
     /// itself without being symmetries: a hole or a boss on one side only.
     /// A registered pose is checked against each of these twins.
@@ -180,6 +184,7 @@ impl PartModel {
             registrar: Box::new(fpfh.clone()),
             tree: KdTree3::new(&points),
             dense_tree: KdTree3::new(part.samples),
+            dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)),
             dense_points: part.samples.to_vec(),
             dense_normals: part.normals.to_vec(),
             near_symmetries,

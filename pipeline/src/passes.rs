@@ -61,7 +61,7 @@ pub fn resolve_near_symmetry(
         return pose;
     }
     let tw = &params.twins;
-    let fine = (tw.judge_tol_frac * model.diameter_m).max(tw.judge_tol_min_m);
+    let fine = tw.judge_tol_m(model.diameter_m);
     // Both ways: the model surface the camera resolves (within 70° of the
     // viewing ray) must lie on the measured depth or behind an occluder, and
     // the segment's own points must lie on the model. The first alone cannot
@@ -70,7 +70,12 @@ pub fn resolve_near_symmetry(
     let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
     let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
     let score = |p: &Rigid3| {
-        let on_model = model.dense_tree.count_within(&probe, &p.inverse(), fine) as f64 / probe.len().max(1) as f64;
+        let on_dense = if model.dense_grid.radius() == fine {
+            model.dense_grid.count_within(&probe, &p.inverse())
+        } else {
+            model.dense_tree.count_within(&probe, &p.inverse(), fine)
+        };
+        let on_model = on_dense as f64 / probe.len().max(1) as f64;
         let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
         v.score * on_model
     };

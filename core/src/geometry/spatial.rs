@@ -113,6 +113,149 @@ impl KdTree3 {
     }
 }
 
+/// A fixed-radius index: whether any of a static set of points lies within
+/// the radius it was built for of a query, answered exactly as
+/// [`KdTree3::has_within`] answers it (the same distance, the same
+/// inclusive test) from a uniform grid of cells just over twice the radius
+/// wide. A query looks at the 2 × 2 × 2 cells its ball can reach and stops
+/// at the first point inside: several times cheaper than a nearest-point
+/// search when, as in an inlier count, most queries lie on the surface.
+#[derive(Clone)]
+pub struct RadiusGrid {
+    radius: f64,
+    origin: [f64; 3],
+    cell: f64,
+    dims: [usize; 3],
+    /// Per cell (x fastest), the start of its points in `points`; one more
+    /// entry closes the last cell.
+    starts: Vec<u32>,
+    points: Vec<[f64; 3]>,
+}
+
+impl std::fmt::Debug for RadiusGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RadiusGrid")
+            .field("radius", &self.radius)
+            .field("points", &self.points.len())
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+impl RadiusGrid {
+    /// At most this many cells along an axis (wider cells beyond it: still
+    /// exact, a query then scans more points).
+    const MAX_CELLS_PER_AXIS: f64 = 160.0;
+
+    /// Indexes `points` (finite, any frame) for queries of `radius` (metres,
+    /// finite and positive; otherwise, or with no points, every query
+    /// answers no).
+    pub fn new(points: &[Point3<f64>], radius: f64) -> Self {
+        let empty = Self { radius, origin: [0.0; 3], cell: 1.0, dims: [0; 3], starts: vec![0], points: Vec::new() };
+        if points.is_empty() || !(radius.is_finite() && radius > 0.0) {
+            return empty;
+        }
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+        // Just over 2 r, so that rounding never lets a ball reach past the
+        // two cells per axis a query looks at.
+        let cell = (2.0 * radius * (1.0 + 1e-6)).max(extent / Self::MAX_CELLS_PER_AXIS);
+        let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
+        let mut grid = Self { radius, origin: lo, cell, dims, starts: Vec::new(), points: Vec::new() };
+        let keys: Vec<usize> = points
+            .iter()
+            .map(|p| {
+                let c = [0, 1, 2].map(|a| (((p[a] - lo[a]) / cell).floor() as usize).min(dims[a] - 1));
+                grid.index(c)
+            })
+            .collect();
+        let cells = dims[0] * dims[1] * dims[2];
+        let mut starts = vec![0u32; cells + 1];
+        for &k in &keys {
+            starts[k + 1] += 1;
+        }
+        for k in 0..cells {
+            starts[k + 1] += starts[k];
+        }
+        let mut next = starts.clone();
+        let mut sorted = vec![[0.0; 3]; points.len()];
+        for (p, &k) in points.iter().zip(&keys) {
+            sorted[next[k] as usize] = [p.x, p.y, p.z];
+            next[k] += 1;
+        }
+        grid.starts = starts;
+        grid.points = sorted;
+        grid
+    }
+
+    fn index(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+    }
+
+    /// The radius the grid answers for.
+    pub fn radius(&self) -> f64 {
+        self.radius
+    }
+
+    /// Whether an indexed point lies within the radius (inclusive) of
+    /// `query`.
+    pub fn has_within(&self, query: &Point3<f64>) -> bool {
+        if self.points.is_empty() {
+            return false;
+        }
+        // Per axis the query's cell and the neighbour on the side of the
+        // cell its ball reaches into.
+        let mut span = [[0i64; 2]; 3];
+        for a in 0..3 {
+            let rel = (query[a] - self.origin[a]) / self.cell;
+            if !rel.is_finite() {
+                return false;
+            }
+            let c = rel.floor();
+            let n = if rel - c < 0.5 { c - 1.0 } else { c + 1.0 };
+            span[a] = [c.min(n) as i64, c.max(n) as i64];
+        }
+        let inside = |v: i64, a: usize| v >= 0 && (v as usize) < self.dims[a];
+        let q = [query.x, query.y, query.z];
+        for z in span[2][0]..=span[2][1] {
+            if !inside(z, 2) {
+                continue;
+            }
+            for y in span[1][0]..=span[1][1] {
+                if !inside(y, 1) {
+                    continue;
+                }
+                for x in span[0][0]..=span[0][1] {
+                    if !inside(x, 0) {
+                        continue;
+                    }
+                    let k = self.index([x as usize, y as usize, z as usize]);
+                    let cell = &self.points[self.starts[k] as usize..self.starts[k + 1] as usize];
+                    if cell.iter().any(|p| {
+                        let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                        (dx * dx + dy * dy + dz * dz).sqrt() <= self.radius
+                    }) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// How many of `points`, mapped into the grid's frame by
+    /// `grid_from_points`, lie within the radius of an indexed point.
+    pub fn count_within(&self, points: &[Point3<f64>], grid_from_points: &Rigid3) -> usize {
+        points.iter().filter(|p| self.has_within(&(grid_from_points * *p))).count()
+    }
+}
+
 fn sort_neighbours(v: &mut [Neighbour]) {
     v.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
 }
@@ -151,6 +294,35 @@ mod tests {
             assert_eq!(within.len(), expected);
             assert!(within.windows(2).all(|w| w[0].distance <= w[1].distance));
         }
+    }
+
+    #[test]
+    fn the_radius_grid_answers_as_the_tree_does() {
+        let pts = cloud(3000, 3);
+        let tree = KdTree3::new(&pts);
+        let mut r = SplitMix64::new(4);
+        for radius in [0.004, 0.02, 0.05, 0.3] {
+            let grid = RadiusGrid::new(&pts, radius);
+            assert_eq!(grid.radius(), radius);
+            // Queries on, near and far outside the cloud.
+            for q in cloud(400, 5) {
+                let q = Point3::new(1.6 * q.x - 0.3, 1.6 * q.y - 0.3, 1.6 * q.z - 0.3);
+                assert_eq!(grid.has_within(&q), tree.has_within(&q, radius), "{q:?} r {radius}");
+            }
+            for p in pts.iter().step_by(7) {
+                // Points at nearly the radius from an indexed one.
+                let d = nalgebra::Vector3::new(r.next_f64() - 0.5, r.next_f64() - 0.5, r.next_f64() - 0.5).normalize();
+                for f in [0.999, 1.0, 1.001] {
+                    let q = p + d * radius * f;
+                    assert_eq!(grid.has_within(&q), tree.has_within(&q, radius), "{q:?} r {radius}");
+                }
+            }
+            let pose = Rigid3::new(nalgebra::Vector3::new(0.01, 0.0, -0.02), nalgebra::Vector3::new(0.1, 0.2, 0.0));
+            assert_eq!(grid.count_within(&pts, &pose), tree.count_within(&pts, &pose, radius));
+        }
+        assert!(!RadiusGrid::new(&[], 0.1).has_within(&Point3::origin()));
+        assert!(!RadiusGrid::new(&pts, 0.0).has_within(&pts[0]));
+        assert!(!RadiusGrid::new(&pts, 0.1).has_within(&Point3::new(f64::NAN, 0.0, 0.0)));
     }
 
     #[test]

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::geometry::cloud::{farthest_point_sample, normals_pca, voxel_subsample};
-use crate::geometry::spatial::KdTree3;
+use crate::geometry::spatial::{KdTree3, RadiusGrid};
 use crate::geometry::transform::Rigid3;
 use crate::geometry::wsvd::wsvd;
 use crate::registration::fpfh::fpfh;
@@ -352,6 +352,9 @@ pub struct PacModel {
     pub diameter_m: f64,
     pub voxel_m: f64,
     tree: KdTree3,
+    /// The fine points again, for the inlier counts at
+    /// `inlier_voxels × voxel` (the same answers as `tree`'s, faster).
+    inliers: RadiusGrid,
 }
 
 impl PacModel {
@@ -384,7 +387,8 @@ impl PacModel {
         let centred: Vec<Point3<f64>> = vs.points.iter().map(|p| Point3::from(p - centroid)).collect();
         let side = build_side(centred, normals, backend, voxel, params.model_superpoints);
         let tree = KdTree3::new(&side.points);
-        Ok(Self { side, centroid, diameter_m, voxel_m: voxel, tree })
+        let inliers = RadiusGrid::new(&side.points, params.inlier_voxels * voxel);
+        Ok(Self { side, centroid, diameter_m, voxel_m: voxel, tree, inliers })
     }
 
     /// The fine points' descriptors (one row per fine point), for caching.
@@ -458,8 +462,14 @@ pub fn register(
     // Ranking the hypotheses needs no more than a few hundred probes.
     let stride = (scene.points.len() / 400).max(1);
     let probe: Vec<Point3<f64>> = scene.points.iter().step_by(stride).copied().collect();
-    let mut scored: Vec<(Rigid3, usize)> =
-        hypotheses.iter().map(|h| (*h, model.tree.count_within(&probe, &h.inverse(), thr))).collect();
+    let count = |points: &[Point3<f64>], model_from_scene: &Rigid3| {
+        if model.inliers.radius() == thr {
+            model.inliers.count_within(points, model_from_scene)
+        } else {
+            model.tree.count_within(points, model_from_scene, thr)
+        }
+    };
+    let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, count(&probe, &h.inverse()))).collect();
     if scored.is_empty() {
         return Err(PacError::NoHypothesis);
     }
@@ -479,7 +489,7 @@ pub fn register(
     .next()
     .ok_or(PacError::NoHypothesis)?;
     let to_model = Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
-    let inliers_final = model.tree.count_within(&scene.points, &best.camera_from_centred.inverse(), thr);
+    let inliers_final = count(&scene.points, &best.camera_from_centred.inverse());
     Ok(PacResult {
         camera_from_model: best.camera_from_centred * to_model,
         inliers: inliers_final,
@@ -596,7 +606,7 @@ pub fn refine_hypotheses(
     // Two-sided agreement: the share of scene points on the model, times the
     // share of camera-facing model points with a scene point near them (a
     // flipped plate explains the scene but predicts surface where none is).
-    let scene_tree = KdTree3::new(scene_points);
+    let scene_grid = RadiusGrid::new(scene_points, thr);
     let agreement = |camera_from_centred: &Rigid3| {
         let on_model = on_model(camera_from_centred) as f64 / scene_points.len() as f64;
         let (mut facing, mut covered) = (0usize, 0usize);
@@ -604,7 +614,7 @@ pub fn refine_hypotheses(
             let pc = camera_from_centred * p;
             if (camera_from_centred.rotation * n).dot(&pc.coords) < 0.0 {
                 facing += 1;
-                if scene_tree.has_within(&pc, thr) {
+                if scene_grid.has_within(&pc) {
                     covered += 1;
                 }
             }

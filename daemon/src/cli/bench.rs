@@ -16,7 +16,7 @@ use zerobp_cad::load::Units;
 use zerobp_cad::store::{ModelStore, PrepareParams};
 use zerobp_core::geometry::cloud::{normals_pca, voxel_subsample};
 use zerobp_core::geometry::mesh::TriMesh;
-use zerobp_core::geometry::spatial::{KdTree3, knn_brute_force};
+use zerobp_core::geometry::spatial::{KdTree3, RadiusGrid, knn_brute_force};
 use zerobp_core::geometry::wsvd::wsvd;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
 use zerobp_core::rng::SplitMix64;
@@ -276,6 +276,27 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         ),
         ours: a,
         baseline_name: "one nearest-neighbour pass",
+        baseline: b,
+    });
+
+    // Inlier count: 5 k surface points a little off the 20 k target, at a
+    // 1 %-of-diameter radius (the twin judge's), by the fixed-radius grid
+    // against the k-d tree's nearest-point test.
+    let radius = 0.01 * diameter;
+    let grid = RadiusGrid::new(&target.points, radius);
+    let target_tree = KdTree3::new(&target.points);
+    let off = Isometry3::new(Vector3::new(0.2 * radius, 0.0, 0.0), Vector3::zeros());
+    let (mut n_grid, mut n_tree) = (0, 0);
+    let (a, b) = interleaved(
+        reps * 2,
+        || n_grid = grid.count_within(black_box(&source), &off),
+        || n_tree = target_tree.count_within(black_box(&source), &off, radius),
+    );
+    anyhow::ensure!(n_grid == n_tree, "the grid counted {n_grid} inliers, the k-d tree {n_tree}");
+    rows.push(Row {
+        name: format!("inlier count, 5 k queries at r = 1 % of d, 20 k points ({n_grid} inliers, both)"),
+        ours: a,
+        baseline_name: "k-d tree nearest point",
         baseline: b,
     });
 
