@@ -106,6 +106,18 @@ impl DepthFrame {
         (0..w * self.intrinsics.height).map(|i| self.normal(i % w, i / w, step)).collect()
     }
 
+    /// [`DepthFrame::normals`] at the pixels `mask` marks, `None`
+    /// elsewhere: the same values where it computes them, without the cost
+    /// of the pixels outside a region of interest.
+    pub fn normals_where(&self, mask: &[bool], step: u32) -> Vec<Option<Vector3<f64>>> {
+        let w = self.intrinsics.width;
+        (0..w * self.intrinsics.height)
+            .map(
+                |i| if mask.get(i as usize).copied().unwrap_or(false) { self.normal(i % w, i / w, step) } else { None },
+            )
+            .collect()
+    }
+
     /// The normal of [`DepthFrame::normals`] at one pixel.
     pub fn normal(&self, u: u32, v: u32, step: u32) -> Option<Vector3<f64>> {
         let (w, h) = (self.intrinsics.width, self.intrinsics.height);
@@ -149,6 +161,9 @@ mod tests {
         let centre = n[15 * 40 + 20].expect("interior normal");
         assert!((centre - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-9);
         assert!(n[0].is_none(), "border pixels have no normal");
+        let mask: Vec<bool> = (0..1200).map(|i| i % 3 == 0).collect();
+        let m = f.normals_where(&mask, 1);
+        assert!((0..1200).all(|i| m[i] == if mask[i] { n[i] } else { None }));
         let p = f.point(20, 15).expect("valid");
         assert!((p - Point3::new(0.0, 0.0, 0.8)).norm() < 1e-6);
     }

@@ -108,7 +108,8 @@ fn pixel_bbox(width: u32, pixels: &[u32]) -> [u32; 4] {
 /// Segments the pixels of `roi` in `frame`, largest first.
 pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -> Vec<Segment> {
     let (w, h) = (frame.width() as usize, frame.height() as usize);
-    let normals = frame.normals(params.normal_step);
+    // Only pixels of the region are ever linked.
+    let normals = frame.normals_where(roi, params.normal_step);
     let cos = Cosines::of(params);
     let linked = |a: usize, b: usize| {
         roi[a]
