@@ -70,11 +70,7 @@ pub fn resolve_near_symmetry(
     let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
     let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
     let score = |p: &Rigid3| {
-        let on_dense = if model.dense_grid.radius() == fine {
-            model.dense_grid.count_within(&probe, &p.inverse())
-        } else {
-            model.dense_tree.count_within(&probe, &p.inverse(), fine)
-        };
+        let on_dense = model.dense_grid.count_within_or_tree(&model.dense_tree, &probe, &p.inverse(), fine);
         let on_model = on_dense as f64 / probe.len().max(1) as f64;
         let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
         v.score * on_model

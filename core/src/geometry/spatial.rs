@@ -254,6 +254,23 @@ impl RadiusGrid {
     pub fn count_within(&self, points: &[Point3<f64>], grid_from_points: &Rigid3) -> usize {
         points.iter().filter(|p| self.has_within(&(grid_from_points * *p))).count()
     }
+
+    /// [`Self::count_within`] at `radius`: this grid's count when it was
+    /// built for that radius, else `tree`'s (an index over the same points)
+    /// — for callers whose radius may differ from the one prepared.
+    pub fn count_within_or_tree(
+        &self,
+        tree: &KdTree3,
+        points: &[Point3<f64>],
+        grid_from_points: &Rigid3,
+        radius: f64,
+    ) -> usize {
+        if self.radius == radius {
+            self.count_within(points, grid_from_points)
+        } else {
+            tree.count_within(points, grid_from_points, radius)
+        }
+    }
 }
 
 fn sort_neighbours(v: &mut [Neighbour]) {
@@ -319,6 +336,9 @@ mod tests {
             }
             let pose = Rigid3::new(nalgebra::Vector3::new(0.01, 0.0, -0.02), nalgebra::Vector3::new(0.1, 0.2, 0.0));
             assert_eq!(grid.count_within(&pts, &pose), tree.count_within(&pts, &pose, radius));
+            for r2 in [radius, 0.5 * radius] {
+                assert_eq!(grid.count_within_or_tree(&tree, &pts, &pose, r2), tree.count_within(&pts, &pose, r2));
+            }
         }
         assert!(!RadiusGrid::new(&[], 0.1).has_within(&Point3::origin()));
         assert!(!RadiusGrid::new(&pts, 0.0).has_within(&pts[0]));

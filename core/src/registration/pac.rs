@@ -463,11 +463,7 @@ pub fn register(
     let stride = (scene.points.len() / 400).max(1);
     let probe: Vec<Point3<f64>> = scene.points.iter().step_by(stride).copied().collect();
     let count = |points: &[Point3<f64>], model_from_scene: &Rigid3| {
-        if model.inliers.radius() == thr {
-            model.inliers.count_within(points, model_from_scene)
-        } else {
-            model.tree.count_within(points, model_from_scene, thr)
-        }
+        model.inliers.count_within_or_tree(&model.tree, points, model_from_scene, thr)
     };
     let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, count(&probe, &h.inverse()))).collect();
     if scored.is_empty() {
