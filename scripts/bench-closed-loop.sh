@@ -37,8 +37,8 @@ python3 - "$out" "${parts[@]}" <<'PY' | tee "$out/table.md"
 import json, os, sys
 out, parts = sys.argv[1], sys.argv[2:]
 rows, tot = [], dict(t=0, g=0, w=0, s=0, l=0, t2=0, g2=0)
-print("| part | triggers | good picks | wrong picks | NoPick by reason | parts start → left | cleared | good picks / triggers until 2 left | registrations / trigger | reused / trigger | vision p50 / p99 ms | capture p50 ms |")
-print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+print("| part | triggers | good picks | wrong picks | NoPick by reason | NoPicks the true poses could pick | parts start → left | cleared | good picks / triggers until 2 left | registrations / trigger | reused / trigger | vision p50 / p99 ms | capture p50 ms |")
+print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 vis = []
 for p in parts:
     name = os.path.basename(p)[:-4]
@@ -47,7 +47,11 @@ for p in parts:
     nop = ", ".join(f"{k} {v}" for k, v in s["nopicks"].items()) or "-"
     if hurdles:
         nop += f" (NoGrasp: {hurdles})"
-    print(f"| {name} | {s['triggers']} | {s['good_picks']} | {s['wrong_picks']} | {nop} | {s['parts_start']} → {s['parts_left']} "
+    nn = sum(s["nopicks"].values())
+    tp = s.get("nopicks_truth_pickable", 0)
+    tot["n"] = tot.get("n", 0) + nn
+    tot["p"] = tot.get("p", 0) + tp
+    print(f"| {name} | {s['triggers']} | {s['good_picks']} | {s['wrong_picks']} | {nop} | {tp} of {nn} | {s['parts_start']} → {s['parts_left']} "
           f"| {100*s['cleared_mean']:.0f} % | {100*s['good_pick_rate_until_2_left']:.0f} % | {s.get('registrations_mean', 0):.1f} "
           f"| {s.get('reused_mean', 0):.1f} | {s['vision_ms_p50']:.0f} / {s['vision_ms_p99']:.0f} | {s['capture_ms_p50']:.0f} |")
     tot["r"] = tot.get("r", 0) + s.get("registrations_mean", 0) * s["triggers"]
@@ -56,6 +60,6 @@ for p in parts:
     tot["s"] += s["parts_start"]; tot["l"] += s["parts_left"]
     vis.append(s["vision_ms_p50"])
 vis.sort()
-print(f"| **all** | {tot['t']} | {tot['g']} | {tot['w']} | | {tot['s']} → {tot['l']} | {100*(1-tot['l']/max(tot['s'],1)):.0f} % | "
+print(f"| **all** | {tot['t']} | {tot['g']} | {tot['w']} | | {tot.get('p', 0)} of {tot.get('n', 0)} | {tot['s']} → {tot['l']} | {100*(1-tot['l']/max(tot['s'],1)):.0f} % | "
       f"{100*tot['g']/max(tot['t'],1):.0f} % of all triggers | {tot.get('r', 0)/max(tot['t'],1):.1f} | {tot.get('u', 0)/max(tot['t'],1):.1f} | median of p50s {vis[len(vis)//2]:.0f} | |")
 PY

@@ -144,6 +144,14 @@ pub struct NoPick {
     pub text: String,
 }
 
+/// The obstacles a grasp is checked against: every point of the bin's
+/// region, thinned to 3 mm voxels.
+pub fn obstacle_points(df: &DepthFrame, det: &BinDetection) -> Vec<Point3<f64>> {
+    let roi_points: Vec<_> =
+        det.roi.iter().enumerate().filter(|(_, r)| **r).filter_map(|(i, _)| df.point_at(i)).collect();
+    voxel_subsample(&roi_points, 0.003).map(|v| v.points).unwrap_or(roi_points)
+}
+
 /// One captured frame as a cycle sees it.
 #[derive(Debug, Clone, Copy)]
 pub struct CycleFrame<'a> {
@@ -193,10 +201,7 @@ pub fn pick_in_frame(
         let text = format!("no part-sized regions among {} bin pixels", det.roi_pixels);
         return no(NoPickReason::NoParts, text, Some(det), 0);
     }
-    // The obstacles: every bin pixel's point, thinned to 3 mm voxels.
-    let roi_points: Vec<_> =
-        det.roi.iter().enumerate().filter(|(_, r)| **r).filter_map(|(i, _)| df.point_at(i)).collect();
-    let scene_points = voxel_subsample(&roi_points, 0.003).map(|v| v.points).unwrap_or(roi_points);
+    let scene_points = obstacle_points(df, &det);
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
     let (mut reused, mut recall, mut searched, mut found_after) = (0, None, 0, None);
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {

@@ -16,8 +16,10 @@ use serde::Serialize;
 use zerobp_cad::store::ModelBody;
 use zerobp_core::frame::bin::BinPrior;
 use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::grasp::{GraspHurdle, PickChoice, PickScene, PoseCandidate, choose_grasp};
 use zerobp_core::metrics::ObjectModel;
 use zerobp_pipeline::judge::{Judge, TrueScene, judge_pick};
+use zerobp_pipeline::pick::obstacle_points;
 use zerobp_pipeline::{CycleFrame, PickSettings, PipelineParams, pick_in_frame};
 use zerobp_sim::scene::{LiveBin, SimPart};
 
@@ -33,6 +35,8 @@ pub struct CellArgs {
     pub max_triggers: u32,
     pub nopick_limit: u32,
     pub detect_bin: bool,
+    /// Per-trigger pictures of the segments and the poses.
+    pub overlay_dir: Option<std::path::PathBuf>,
 }
 
 /// What happened to the triggers of one bin, or of all bins together.
@@ -49,6 +53,12 @@ pub struct Tally {
     pub nograsp_hurdles: BTreeMap<String, u32>,
     /// Wrong picks by what the judge found.
     pub wrong: BTreeMap<String, u32>,
+    /// NoPick answers where the true poses, grasp-checked against the same
+    /// frame, would have given a pick (the pose was what failed)…
+    pub nopicks_truth_pickable: u32,
+    /// …and, for the others, the test that rejected most of the true
+    /// poses' grasps (the pile held nothing this gripper could pick).
+    pub nopicks_truth_hurdles: BTreeMap<String, u32>,
 }
 
 impl Tally {
@@ -58,10 +68,12 @@ impl Tally {
         self.triggers += other.triggers;
         self.good_picks += other.good_picks;
         self.wrong_picks += other.wrong_picks;
+        self.nopicks_truth_pickable += other.nopicks_truth_pickable;
         for (mine, theirs) in [
             (&mut self.nopicks, &other.nopicks),
             (&mut self.nograsp_hurdles, &other.nograsp_hurdles),
             (&mut self.wrong, &other.wrong),
+            (&mut self.nopicks_truth_hurdles, &other.nopicks_truth_hurdles),
         ] {
             for (k, v) in theirs {
                 *mine.entry(k.clone()).or_default() += v;
@@ -180,6 +192,7 @@ pub fn run_cell(
                 base_from_camera: &base_from_camera,
                 last: last.as_ref(),
             };
+            let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let t = Instant::now();
             let mut result = pick_in_frame(&frame, part, params, settings, &|| false, &mut |_| {});
             let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -189,14 +202,28 @@ pub fn run_cell(
             reused.push(result.reused as f64);
             searched.push(result.searched as f64);
             summary.bound_stops += u32::from(result.stopped_on_bound);
-            let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let (good, status) = match &result.outcome {
                 Err(np) => {
                     count(&mut run.nopicks, format!("{:?}", np.reason));
                     if let Some(h) = np.hurdle {
                         count(&mut run.nograsp_hurdles, format!("{h:?}"));
                     }
-                    (false, format!("NoPick({:?}: {})", np.reason, np.text))
+                    let truth = match &result.detection {
+                        Some(det) => {
+                            match truth_pick(&capture.depth, det, &truths, part, settings, &base_from_camera) {
+                                Ok(_) => {
+                                    run.nopicks_truth_pickable += 1;
+                                    "the true poses could pick".to_string()
+                                }
+                                Err(h) => {
+                                    count(&mut run.nopicks_truth_hurdles, format!("{h:?}"));
+                                    format!("the true poses could not either ({h:?})")
+                                }
+                            }
+                        }
+                        None => "no bin, the true poses not tried".to_string(),
+                    };
+                    (false, format!("NoPick({:?}: {}); {truth}", np.reason, np.text))
                 }
                 Ok(c) => {
                     let cand = &result.candidates[c.candidate];
@@ -238,6 +265,10 @@ pub fn run_cell(
                     }
                 }
             };
+            if let (Some(dir), Some(det)) = (&a.overlay_dir, &result.detection) {
+                let stem = format!("bin{}-t{:02}", b + 1, run.triggers);
+                draw_trigger(dir, &stem, &capture.depth, det, &prior, part, params, &result)?;
+            }
             streak = if good { 0 } else { streak + 1 };
             if left >= 2 {
                 triggers_until_2 += 1;
@@ -275,10 +306,56 @@ pub fn run_cell(
     Ok(summary)
 }
 
+/// The pictures of one trigger: `STEM-segments.png` (the segmentation
+/// redone on the same frame, outside the timed vision) and `STEM-poses.png`.
+#[allow(clippy::too_many_arguments)]
+fn draw_trigger(
+    dir: &Path,
+    stem: &str,
+    depth: &zerobp_core::frame::depth::DepthFrame,
+    det: &zerobp_core::frame::bin::BinDetection,
+    prior: &BinPrior,
+    part: &zerobp_pipeline::PickablePart,
+    params: &PipelineParams,
+    result: &zerobp_pipeline::FramePick,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create the overlay folder {}", dir.display()))?;
+    let segs = zerobp_pipeline::segment_frame(depth, prior, Some(part.part.diameter_m), params)
+        .map(|(_, s)| s)
+        .unwrap_or_default();
+    let save = |img: image::RgbImage, what: &str| -> Result<()> {
+        let path = dir.join(format!("{stem}-{what}.png"));
+        img.save(&path).with_context(|| format!("cannot write {}", path.display()))
+    };
+    save(crate::overlay::segment_overlay(depth, &det.roi, &segs), "segments")?;
+    let drawn: Vec<_> = result.candidates.iter().map(|c| (&part.part, c.camera_from_model, c.score)).collect();
+    let picked = result.outcome.as_ref().ok().map(|c| c.candidate);
+    save(crate::overlay::overlay(depth, &drawn, picked, Some(&det.roi)), "poses")
+}
+
+/// The pick the true poses give on this frame: every instance offered at
+/// score 1 to the same grasp choice, against the same obstacles and
+/// measured depth as the pipeline's own candidates — what a perfect
+/// perception would have answered. Err: the hurdle that rejected most.
+fn truth_pick(
+    depth: &zerobp_core::frame::depth::DepthFrame,
+    det: &zerobp_core::frame::bin::BinDetection,
+    truths: &[Rigid3],
+    part: &zerobp_pipeline::PickablePart,
+    settings: &PickSettings,
+    base_from_camera: &Rigid3,
+) -> Result<PickChoice, GraspHurdle> {
+    let points = obstacle_points(depth, det);
+    let scene = PickScene { points_in_camera: &points, bin: &det.bin, base_from_camera, depth: Some(depth) };
+    let cands: Vec<PoseCandidate> =
+        truths.iter().map(|t| PoseCandidate { model_id: 0, camera_from_model: *t, score: 1.0 }).collect();
+    choose_grasp(&cands, &part.pick, &part.gripper, &scene, &settings.params).map_err(|np| np.reason)
+}
+
 /// Prints the summary and writes it as JSON when asked.
 pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
     println!(
-        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}); parts {} → {} ({:.0} % cleared on average); \
+        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}; the true poses could pick in {} of them, the others {:?}); parts {} → {} ({:.0} % cleared on average); \
          good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
         s.part,
         s.total.triggers,
@@ -286,6 +363,8 @@ pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
         s.total.wrong_picks,
         s.total.nopicks,
         s.total.nograsp_hurdles,
+        s.total.nopicks_truth_pickable,
+        s.total.nopicks_truth_hurdles,
         s.total.parts_start,
         s.total.parts_left,
         100.0 * s.cleared_mean,

@@ -83,6 +83,11 @@ pub struct DemoArgs {
     /// `--no-reuse` still apply.
     #[arg(long, requires = "closed_loop")]
     params: Option<PathBuf>,
+    /// Closed loop: write two pictures per trigger into OUT/closed-loop/
+    /// (the segments, coloured; the poses kept, red to green by score, the
+    /// picked one cyan), drawn after the trigger's vision time is taken.
+    #[arg(long, requires = "closed_loop")]
+    overlays: bool,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -142,6 +147,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             max_triggers: a.max_triggers,
             nopick_limit: a.nopick_limit,
             detect_bin: a.detect_bin,
+            overlay_dir: a.overlays.then(|| out.join("closed-loop")),
         };
         let summary =
             crate::cli::closed_loop::run_cell(&name, &prepared.model.body, &loaded, &params, &settings, &cell)?;
