@@ -8,7 +8,10 @@
 //! these links separates them; a part's own sharp convex edges stay linked.
 //! This is the locally-convex criterion of LCCP, applied on the pixel grid.
 //! Over-segmentation (one part split into faces) is tolerated: registration
-//! rejects fragments it cannot explain.
+//! rejects fragments it cannot explain. A metal face seen obliquely loses
+//! pixels to sensor dropouts in speckles; links may reach across a few
+//! missing pixels (`max_gap_px`, off by default) so such a face stays one
+//! region.
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -40,6 +43,20 @@ pub struct SegmentParams {
     /// …and at least this many do.
     #[serde(default = "default_min_boundary_links")]
     pub min_boundary_links: u32,
+    /// A pixel links across up to this many pixels without depth to the
+    /// first one with depth beyond them: an oblique face whose sensor
+    /// drops out in speckles stays one region instead of crumbling into
+    /// pieces too small to keep. 0 (the default): only the four
+    /// neighbours. 2 raised dev-suite AR by 0.017 and left the validation
+    /// suite's unchanged, but it also joins more touching parts, and the
+    /// closed-loop cell picked wrong twice as often (BENCHMARKS.md,
+    /// session 11).
+    #[serde(default = "default_max_gap_px")]
+    pub max_gap_px: u32,
+}
+
+fn default_max_gap_px() -> u32 {
+    0
 }
 
 fn default_convex_boundary_frac() -> f64 {
@@ -62,6 +79,7 @@ impl Default for SegmentParams {
             min_pixels: 150,
             convex_boundary_frac: default_convex_boundary_frac(),
             min_boundary_links: default_min_boundary_links(),
+            max_gap_px: default_max_gap_px(),
         }
     }
 }
@@ -137,17 +155,20 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
                     queue.push(j);
                 }
             };
-            if u > 0 {
-                visit(i - 1);
-            }
-            if u + 1 < w {
-                visit(i + 1);
-            }
-            if v > 0 {
-                visit(i - w);
-            }
-            if v + 1 < h {
-                visit(i + w);
+            // The four neighbours; across missing pixels (sensor
+            // dropouts), the first pixel with depth beyond them.
+            for (du, dv) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                for k in 1..=(params.max_gap_px as i64 + 1) {
+                    let (uu, vv) = (u as i64 + du * k, v as i64 + dv * k);
+                    if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
+                        break;
+                    }
+                    let j = vv as usize * w + uu as usize;
+                    if frame.depth_at(j) > 0.0 {
+                        visit(j);
+                        break;
+                    }
+                }
             }
         }
         segments.push(pixels);
@@ -518,6 +539,33 @@ mod tests {
         let whole = split_by_boundaries(&f, &roof, &params);
         assert_eq!(whole.len(), 1, "{:?}", whole.iter().map(|p| p.pixels.len()).collect::<Vec<_>>());
         assert!(whole[0].pixels.len() * 100 >= roof.len() * 85, "{} of {}", whole[0].pixels.len(), roof.len());
+    }
+
+    #[test]
+    fn a_speckled_face_stays_one_segment_across_its_dropouts() {
+        // A plate at 0.9 m over a floor at 1 m whose sensor drops 45 % of
+        // its pixels at random (an oblique metal face): below the square
+        // lattice's percolation threshold the four-neighbour links crumble
+        // it into specks; linking across up to two missing pixels keeps it.
+        let k = Intrinsics { width: 160, height: 120, fx: 300.0, fy: 300.0, cx: 80.0, cy: 60.0 };
+        let mut d = vec![1.0f32; 160 * 120];
+        let mut plate = Vec::new();
+        let mut rng = crate::rng::SplitMix64::new(11);
+        for v in 20..100u32 {
+            for u in 30..130u32 {
+                let i = (v * 160 + u) as usize;
+                plate.push(i as u32);
+                d[i] = if rng.next_f64() < 0.45 { 0.0 } else { 0.9 };
+            }
+        }
+        let f = DepthFrame::try_new(k, d).expect("valid");
+        let roi: Vec<bool> = f.depth_m().iter().map(|&z| z > 0.0 && z < 0.95).collect();
+        let plate: Vec<u32> = plate.into_iter().filter(|&i| roi[i as usize]).collect();
+        let base = SegmentParams { min_pixels: 100, max_gap_px: 2, ..SegmentParams::default() };
+        let bridged = segment_depth(&f, &roi, &base);
+        assert_eq!(segmentation_scores(&bridged, std::slice::from_ref(&plate), 0.9).0, 1, "{} segments", bridged.len());
+        let crumbled = segment_depth(&f, &roi, &SegmentParams { max_gap_px: 0, ..base });
+        assert_eq!(segmentation_scores(&crumbled, &[plate], 0.5).0, 0, "{} segments", crumbled.len());
     }
 
     #[test]

@@ -41,6 +41,9 @@ pub struct SegmentArgs {
     /// Region growing: absolute tangent-plane tolerance, mm.
     #[arg(long, default_value_t = SegmentParams::default().depth_jump_abs_m * 1000.0)]
     jump_mm: f64,
+    /// Region growing: link across up to this many pixels without depth.
+    #[arg(long, default_value_t = SegmentParams::default().max_gap_px)]
+    max_gap_px: u32,
     /// Write one PNG per frame: depth in gray, each segment in a colour,
     /// pixels outside the bin ROI darkened.
     #[arg(long)]
@@ -86,6 +89,7 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
             smooth_deg: a.smooth_deg,
             normal_step: a.normal_step,
             depth_jump_abs_m: a.jump_mm / 1000.0,
+            max_gap_px: a.max_gap_px,
             ..params.segment
         };
         let result = segment_frame(&ds, f, &prior, diameter, &params);
