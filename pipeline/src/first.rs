@@ -35,7 +35,8 @@ use zerobp_core::grasp::{
 use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{
-    Candidate, explained, kept, par_map, pixel_points, register_unsearched, remainders_of, rescue, split_pieces,
+    Candidate, explained, kept, par_map, pixel_points, register_unsearched, remainders_of, rescue, same_instance,
+    split_pieces,
 };
 use crate::recall::Recalled;
 
@@ -179,6 +180,8 @@ pub struct FirstResult {
     /// Registrations done when the chosen pose was found (0: a recalled
     /// pose); the rest were spent making sure nothing ranked higher.
     pub found_after: Option<usize>,
+    /// Poses not picked because they place the instance of a missed pick.
+    pub repeats_of_misses: usize,
 }
 
 /// The best pick so far and what the grasp checks saw.
@@ -190,9 +193,19 @@ struct Tried {
     considered: usize,
     /// Poses grasp-checked.
     checked: usize,
+    /// Missed picks of earlier cycles ([`Recalled::missed`]): a pose of
+    /// the same instance is never picked…
+    missed: Vec<Rigid3>,
+    /// …and these were not.
+    repeats: usize,
 }
 
 impl Tried {
+    /// Whether `pose` places the instance of a missed pick.
+    fn repeats_a_miss(&self, pose: &Rigid3, part: &PickablePart, params: &PipelineParams) -> bool {
+        self.missed.iter().any(|m| same_instance(pose, m, &part.part, params))
+    }
+
     /// Grasp-checks `poses[k]` for `ks` (those scoring at least the pick
     /// threshold) and keeps the better pick.
     fn check(
@@ -201,9 +214,12 @@ impl Tried {
         ks: impl Iterator<Item = usize>,
         part: &PickablePart,
         scene: &PickScene<'_>,
-        pick: &PickSettings,
+        (pick, params): (&PickSettings, &PipelineParams),
     ) {
         let ks: Vec<usize> = ks.filter(|&k| poses[k].1 >= pick.min_score).collect();
+        let before = ks.len();
+        let ks: Vec<usize> = ks.into_iter().filter(|&k| !self.repeats_a_miss(&poses[k].0, part, params)).collect();
+        self.repeats += before - ks.len();
         let new: Vec<PoseCandidate> = ks
             .iter()
             .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
@@ -265,7 +281,10 @@ pub fn pick_first(
     let mut sources: Vec<Vec<u32>> = Vec::new();
     // Registrations done when each pose was found (0: recalled).
     let mut found_at: Vec<usize> = Vec::new();
-    let mut tried = Tried::default();
+    let mut tried = Tried {
+        missed: recalled.map(|r| r.missed.iter().map(|m| m.0).collect()).unwrap_or_default(),
+        ..Tried::default()
+    };
     // The recalled poses first: re-verified on this frame, they need no
     // registration; their parts' segments are fragments below.
     let reused = recalled.map_or(0, |r| r.poses.len());
@@ -276,7 +295,7 @@ pub fn pick_first(
             found_at.push(0);
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter(), part, scene, pick);
+        tried.check(&poses, keep.into_iter(), part, scene, (pick, params));
     }
     let deferred_at_start = deferred.len();
     let (mut registrations, mut fragments) = (0usize, 0usize);
@@ -364,7 +383,7 @@ pub fn pick_first(
             found_at.push(registrations);
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
+        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
     }
     let mut searched = 0;
     if tried.best.is_none() && !to_search.is_empty() && !should_stop() {
@@ -383,14 +402,14 @@ pub fn pick_first(
             }
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, pick);
+        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
     }
     let mut keep = kept(&poses, model, params);
     keep.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1));
     let mut candidates: Vec<Candidate> =
         keep.iter().map(|&k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
     let mut pixels: Vec<Vec<u32>> = keep.iter().map(|&k| std::mem::take(&mut sources[k])).collect();
-    let Tried { best, rejections, considered, checked } = tried;
+    let Tried { best, rejections, considered, checked, repeats, .. } = tried;
     let found_after = best.as_ref().map(|(_, k)| found_at[*k]);
     let choice = match best {
         Some((mut c, k)) => {
@@ -428,6 +447,7 @@ pub fn pick_first(
         stopped_on_bound,
         searched,
         found_after,
+        repeats,
         "pick-first cycle"
     );
     FirstResult {
@@ -443,6 +463,7 @@ pub fn pick_first(
         stopped_on_bound,
         searched,
         found_after,
+        repeats_of_misses: repeats,
     }
 }
 
@@ -576,7 +597,8 @@ mod tests {
         let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
         let poses: Vec<(Rigid3, f64, &[u32])> =
             r.candidates.iter().zip(&r.pixels).map(|(c, px)| (c.camera_from_model, c.score, px.as_slice())).collect();
-        let recall = Recall::remember(&p.df, &poses, sent, &p.part.part, &params);
+        let missed = recalled.as_ref().map_or(&[][..], |r| r.missed.as_slice());
+        let recall = Recall::remember(&p.df, &poses, sent, missed, &p.part.part, &params);
         (r, recall)
     }
 
@@ -652,6 +674,34 @@ mod tests {
         );
         assert!(r3.candidates.iter().any(|c| same(&c.camera_from_model, &moved[j])), "{}", brief(&r3));
         assert!(!same(&picked_pose(&r3), &old));
+    }
+
+    #[test]
+    fn a_missed_pick_is_not_sent_again_until_its_part_moves() {
+        // One plate alone: the robot misses it, so the next captures see it
+        // where it lay. Nothing else can be picked, yet the pose that was
+        // missed is not sent again — however it is found — while its pixels
+        // keep their depth; once the part has moved it is registered and
+        // picked afresh.
+        let here = at(0.0, 0.0, 0.0, 0.3);
+        let p = pile_at(vec![here]);
+        let (r1, m1) = cycle(&p, None);
+        assert!(same(&picked_pose(&r1), &here), "{}", brief(&r1));
+        assert_eq!(r1.repeats_of_misses, 0);
+        let (r2, m2) = cycle(&p, Some(&m1));
+        assert!(r2.choice.is_err(), "the missed pose was sent again: {}", brief(&r2));
+        assert_eq!(r2.registrations, 1, "registered afresh (nothing else picks): {}", brief(&r2));
+        assert_eq!(r2.repeats_of_misses, 1, "{}", brief(&r2));
+        // The memory lasts while the part lies still.
+        assert_eq!(m2.missed.len(), 1);
+        let (r3, m3) = cycle(&p, Some(&m2));
+        assert!(r3.choice.is_err() && r3.repeats_of_misses == 1, "{}", brief(&r3));
+        // Turned 15° in place (a robot that nudged it): a new situation.
+        let turned = at(0.0, 0.0, 0.0, 0.3 + 15f64.to_radians());
+        let (r4, m4) = cycle(&pile_at(vec![turned]), Some(&m3));
+        assert!(same(&picked_pose(&r4), &turned), "{}", brief(&r4));
+        assert_eq!(r4.repeats_of_misses, 0);
+        assert!(m4.missed.is_empty());
     }
 
     #[test]

@@ -346,6 +346,19 @@ pub(crate) fn split_pieces(
     pieces.into_iter().take(params.second_pass.pieces_per_split).map(|p| p.pixels).collect()
 }
 
+/// Whether `a` and `b` place one instance of `model` (the duplicate test
+/// of [`kept`]).
+pub(crate) fn same_instance(a: &Rigid3, b: &Rigid3, model: &PartModel, params: &PipelineParams) -> bool {
+    zerobp_core::frame::verify::same_instance(
+        a,
+        b,
+        params.verify.duplicate_translation_frac * model.diameter_m,
+        params.verify.duplicate_rotation_rad,
+        !model.symmetries.continuous.is_empty(),
+        &model.symmetries.discrete,
+    )
+}
+
 /// Indices of `poses` that survive duplicate suppression (symmetry-aware).
 pub(crate) fn kept(poses: &[(Rigid3, f64)], model: &PartModel, params: &PipelineParams) -> Vec<usize> {
     suppress_duplicates(

@@ -126,6 +126,9 @@ pub struct FramePick {
     pub searched: usize,
     /// Pick-first: registrations done when the chosen pose was found.
     pub found_after: Option<usize>,
+    /// Pick-first: poses not picked because they place the instance of a
+    /// pick the robot missed (its part still lay there at this capture).
+    pub repeats_of_misses: usize,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
     /// Poses of the last cycle re-verified on this frame and offered.
@@ -188,6 +191,7 @@ pub fn pick_in_frame(
         stopped_on_bound: false,
         searched: 0,
         found_after: None,
+        repeats_of_misses: 0,
         outcome: Err(NoPick { reason, hurdle: None, text }),
         reused: 0,
         recall: None,
@@ -203,7 +207,7 @@ pub fn pick_in_frame(
     }
     let scene_points = obstacle_points(df, &det);
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
-    let (mut reused, mut recall, mut searched, mut found_after) = (0, None, 0, None);
+    let (mut reused, mut recall, mut searched, mut found_after, mut repeats_of_misses) = (0, None, 0, None, 0);
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
         let recalled = match frame.last {
             Some(last) if params.reuse.enabled => {
@@ -217,6 +221,7 @@ pub fn pick_in_frame(
         reused = r.reused;
         searched = r.searched;
         found_after = r.found_after;
+        repeats_of_misses = r.repeats_of_misses;
         if params.reuse.enabled {
             let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
             // Only poses that could be picked are worth re-verifying.
@@ -227,7 +232,8 @@ pub fn pick_in_frame(
                 .filter(|(c, _)| c.score >= pick.min_score)
                 .map(|(c, p)| (c.camera_from_model, c.score, p.as_slice()))
                 .collect();
-            recall = Some(Recall::remember(df, &poses, sent, model, params));
+            let missed = recalled.as_ref().map_or(&[][..], |r| r.missed.as_slice());
+            recall = Some(Recall::remember(df, &poses, sent, missed, model, params));
         }
         let found = r.candidates.len();
         let chosen = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate]);
@@ -283,6 +289,7 @@ pub fn pick_in_frame(
         stopped_on_bound,
         searched,
         found_after,
+        repeats_of_misses,
         outcome,
         reused,
         recall,

@@ -13,8 +13,13 @@
 //! carried over — and offered before any registration. A pose whose pixels
 //! changed is not offered at all: its part moved, was covered or was
 //! uncovered, and its segment is registered afresh. The pose the last pick
-//! was made on is never offered again unregistered: if that part is still
-//! there the robot missed it, and only a fresh registration may send it.
+//! was made on is never offered again: if its pixels kept their depth, the
+//! part is still there and the robot missed it — the pose was wrong or its
+//! grasp does not hold — so it becomes a **missed** pose
+//! ([`Recalled::missed`]), and no pose of that instance (within the
+//! duplicate distance) is sent again while its pixels keep their depth,
+//! however it is found. A miss that changed the pile changes the pixels and
+//! clears the memory.
 //!
 //! Segments whose pixels did not change and that no recalled pose explains
 //! gave no pose last time on the same depth: the pick-first cycle registers
@@ -54,6 +59,10 @@ pub struct Recall {
     pub poses: Vec<Remembered>,
     /// The pose the cycle's pick was made on.
     pub sent: Option<Rigid3>,
+    /// Poses sent before whose part was still there at a later capture
+    /// (missed picks), with the pixels they explained then.
+    #[serde(default)]
+    pub missed: Vec<(Rigid3, Vec<u32>)>,
 }
 
 impl Recall {
@@ -61,10 +70,14 @@ impl Recall {
     /// part: a sample of those it was registered on, or those it explained
     /// last cycle); each pose keeps the ones it explains on `df`, so a pose
     /// reused cycle after cycle keeps its pixels rather than thinning them.
+    ///
+    /// `missed`: the missed picks this cycle was told of ([`Recalled::missed`]),
+    /// kept while their pixels keep their depth.
     pub fn remember(
         df: &DepthFrame,
         poses: &[(Rigid3, f64, &[u32])],
         sent: Option<Rigid3>,
+        missed: &[(Rigid3, Vec<u32>)],
         model: &PartModel,
         params: &PipelineParams,
     ) -> Self {
@@ -80,7 +93,7 @@ impl Recall {
                 Remembered { camera_from_model: pose, score, fit, pixels }
             })
             .collect();
-        Self { intrinsics: df.intrinsics, depth_m: df.depth_m().to_vec(), poses, sent }
+        Self { intrinsics: df.intrinsics, depth_m: df.depth_m().to_vec(), poses, sent, missed: missed.to_vec() }
     }
 
     /// Whether `df` can be compared with this recall pixel by pixel: the
@@ -98,6 +111,9 @@ pub struct Recalled {
     pub poses: Vec<(Rigid3, f64, Vec<u32>)>,
     /// Per segment of the new frame: its pixels kept their depth.
     pub unchanged: Vec<bool>,
+    /// Poses sent by an earlier cycle whose pixels still keep their depth:
+    /// the robot missed them, and no pose of that instance is sent again.
+    pub missed: Vec<(Rigid3, Vec<u32>)>,
 }
 
 /// Re-verifies `last`'s poses on `df` (see the module documentation) and
@@ -111,7 +127,7 @@ pub fn recheck(
 ) -> Recalled {
     let r = &params.reuse;
     if !last.comparable(df) {
-        return Recalled { poses: Vec::new(), unchanged: vec![false; segments.len()] };
+        return Recalled { poses: Vec::new(), unchanged: vec![false; segments.len()], missed: Vec::new() };
     }
     let now = df.depth_m();
     // Whether pixel i's depth changed (None: missing in either capture).
@@ -141,11 +157,19 @@ pub fn recheck(
         let was_sent = last.sent == Some(m.camera_from_model);
         let t = tally(&m.pixels, 1);
         tracing::debug!(was_sent, changed = t.0, compared = t.1, pixels = t.2, score = m.score, "recalled pose");
+        if was_sent && still(t) {
+            out.missed.push((m.camera_from_model, m.pixels.clone()));
+        }
         if was_sent || !still(t) {
             continue;
         }
         let v = verify_pose(df, &model.points, &model.normals, &m.camera_from_model, tol);
         out.poses.push((m.camera_from_model, v.score * m.fit, m.pixels.clone()));
+    }
+    for (pose, pixels) in &last.missed {
+        if still(tally(pixels, 1)) {
+            out.missed.push((*pose, pixels.clone()));
+        }
     }
     out.unchanged = segments.iter().map(|s| still(tally(s, r.pixel_stride))).collect();
     out

@@ -96,23 +96,38 @@ pub fn suppress_duplicates(
     let mut kept: Vec<usize> = Vec::new();
     for i in order {
         let (pi, _) = &poses[i];
-        let duplicate = kept.iter().any(|&j| {
-            let pj = &poses[j].0;
-            if (pi.translation.vector - pj.translation.vector).norm() > min_translation_m {
-                return false;
-            }
-            if continuous {
-                return true;
-            }
-            std::iter::once(Rigid3::identity())
-                .chain(discrete.iter().copied())
-                .any(|s| (pi * s).rotation.angle_to(&pj.rotation) < min_rotation_rad)
-        });
+        let duplicate = kept
+            .iter()
+            .any(|&j| same_instance(pi, &poses[j].0, min_translation_m, min_rotation_rad, continuous, discrete));
         if !duplicate {
             kept.push(i);
         }
     }
     kept
+}
+
+/// Whether poses `a` and `b` place one instance: centres within
+/// `min_translation_m` and — for a part without continuous symmetry —
+/// rotations within `min_rotation_rad` (or equivalent under one of
+/// `discrete`, `model_from_model` symmetries). The test of
+/// [`suppress_duplicates`].
+pub fn same_instance(
+    a: &Rigid3,
+    b: &Rigid3,
+    min_translation_m: f64,
+    min_rotation_rad: f64,
+    continuous: bool,
+    discrete: &[Rigid3],
+) -> bool {
+    if (a.translation.vector - b.translation.vector).norm() > min_translation_m {
+        return false;
+    }
+    if continuous {
+        return true;
+    }
+    std::iter::once(Rigid3::identity())
+        .chain(discrete.iter().copied())
+        .any(|s| (a * s).rotation.angle_to(&b.rotation) < min_rotation_rad)
 }
 
 #[cfg(test)]

@@ -275,7 +275,7 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} repeats of a missed pick not sent, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
@@ -284,6 +284,7 @@ pub fn run_cell(
                 result.found_after.map(|n| format!(" (the pick found after {n})")).unwrap_or_default(),
                 result.reused,
                 result.searched,
+                result.repeats_of_misses,
                 result.segments,
                 if result.stopped_on_bound { " (pick-first bound)" } else { "" },
                 capture_ms.last().copied().unwrap_or(0.0)
