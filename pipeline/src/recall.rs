@@ -65,6 +65,23 @@ pub struct Recall {
     pub missed: Vec<(Rigid3, Vec<u32>)>,
 }
 
+/// A [`Recall`] as builds before the missed-pick memory recorded it (the
+/// black box's `recall.bin` of an older daemon): read as a recall that
+/// remembers no missed pick, so old recordings still replay.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct RecallBeforeMisses {
+    intrinsics: Intrinsics,
+    depth_m: Vec<f32>,
+    poses: Vec<Remembered>,
+    sent: Option<Rigid3>,
+}
+
+impl From<RecallBeforeMisses> for Recall {
+    fn from(r: RecallBeforeMisses) -> Self {
+        Self { intrinsics: r.intrinsics, depth_m: r.depth_m, poses: r.poses, sent: r.sent, missed: Vec::new() }
+    }
+}
+
 impl Recall {
     /// Remembers `df` and `poses` (camera_from_model, score, pixels of its
     /// part: a sample of those it was registered on, or those it explained
@@ -173,4 +190,31 @@ pub fn recheck(
     }
     out.unchanged = segments.iter().map(|s| still(tally(s, r.pixel_stride))).collect();
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recording_from_before_the_missed_picks_still_reads() {
+        let intrinsics = Intrinsics { width: 4, height: 2, fx: 10.0, fy: 10.0, cx: 2.0, cy: 1.0 };
+        let pose = Rigid3::translation(0.01, 0.02, 0.5);
+        let now = Recall {
+            intrinsics,
+            depth_m: vec![0.5; 8],
+            poses: vec![Remembered { camera_from_model: pose, score: 0.7, fit: 0.9, pixels: vec![1, 2, 5] }],
+            sent: Some(pose),
+            missed: Vec::new(),
+        };
+        let bytes = postcard::to_stdvec(&now).expect("encodes");
+        assert_eq!(postcard::from_bytes::<Recall>(&bytes).expect("decodes"), now);
+        // The older layout is the same without the trailing list of missed
+        // picks (an empty list is one byte, its length).
+        assert_eq!(bytes.last(), Some(&0));
+        let old = &bytes[..bytes.len() - 1];
+        assert!(postcard::from_bytes::<Recall>(old).is_err(), "the older layout is not read as the new one");
+        let read: Recall = postcard::from_bytes::<RecallBeforeMisses>(old).expect("the older layout").into();
+        assert_eq!(read, now);
+    }
 }

@@ -399,5 +399,15 @@ pub fn read_recall(dir: &Path, record: &CycleRecord) -> Result<Option<Recall>> {
     }
     let path = dir.join("recall.bin");
     let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    Ok(Some(postcard::from_bytes(&bytes).with_context(|| format!("cannot decode {}", path.display()))?))
+    // A recording of a build before the missed-pick memory has no list of
+    // missed picks; it reads as one that missed none.
+    let recall = postcard::from_bytes::<Recall>(&bytes).or_else(|e| {
+        postcard::from_bytes::<zerobp_pipeline::recall::RecallBeforeMisses>(&bytes).map(Recall::from).map_err(|_| e)
+    });
+    Ok(Some(recall.with_context(|| {
+        format!(
+            "cannot decode {} (torn, or written by another zerobp version: replay it with that build)",
+            path.display()
+        )
+    })?))
 }
