@@ -272,11 +272,19 @@ pub fn pick_in_frame(
         Err(np) if np.reason == GraspHurdle::NoCandidates => Err(NoPick {
             reason: NoPickReason::NoPose,
             hurdle: None,
-            text: format!(
-                "no pose verified among {} regions ({registrations} registrations, {found} poses kept, none scoring ≥ {})",
-                segs.len(),
-                pick.min_score
-            ),
+            text: if repeats_of_misses > 0 {
+                format!(
+                    "no pose to send among {} regions ({registrations} registrations, {found} poses kept): the \
+                     {repeats_of_misses} that verify place parts the robot missed last time and that still lie there",
+                    segs.len()
+                )
+            } else {
+                format!(
+                    "no pose verified among {} regions ({registrations} registrations, {found} poses kept, none scoring ≥ {})",
+                    segs.len(),
+                    pick.min_score
+                )
+            },
         }),
         Err(np) => Err(NoPick { reason: NoPickReason::NoGrasp, hurdle: Some(np.reason), text: np.to_string() }),
     };
