@@ -361,13 +361,7 @@ pub(crate) fn same_instance(a: &Rigid3, b: &Rigid3, model: &PartModel, params: &
 
 /// Indices of `poses` that survive duplicate suppression (symmetry-aware).
 pub(crate) fn kept(poses: &[(Rigid3, f64)], model: &PartModel, params: &PipelineParams) -> Vec<usize> {
-    suppress_duplicates(
-        poses,
-        params.verify.duplicate_translation_frac * model.diameter_m,
-        params.verify.duplicate_rotation_rad,
-        !model.symmetries.continuous.is_empty(),
-        &model.symmetries.discrete,
-    )
+    suppress_duplicates(poses, |a, b| same_instance(a, b, model, params))
 }
 
 /// Registers the frame's segments to `model` in two passes (see the module

@@ -80,25 +80,16 @@ pub fn verify_pose_facing(
     Verification { score, visible, agree, violations }
 }
 
-/// Indices of poses to keep: by descending score, a pose is dropped when a
-/// kept one is within `min_translation_m` and — for a part without
-/// continuous symmetry — within `min_rotation_rad` (or equivalent under one
-/// of `discrete`, `model_from_model` symmetries).
-pub fn suppress_duplicates(
-    poses: &[(Rigid3, f64)],
-    min_translation_m: f64,
-    min_rotation_rad: f64,
-    continuous: bool,
-    discrete: &[Rigid3],
-) -> Vec<usize> {
+/// Indices of poses to keep: by descending score, a pose is dropped when
+/// `same(pose, kept)` holds for a kept one — typically [`same_instance`]
+/// with the part's thresholds and symmetries.
+pub fn suppress_duplicates(poses: &[(Rigid3, f64)], same: impl Fn(&Rigid3, &Rigid3) -> bool) -> Vec<usize> {
     let mut order: Vec<usize> = (0..poses.len()).collect();
     order.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1));
     let mut kept: Vec<usize> = Vec::new();
     for i in order {
         let (pi, _) = &poses[i];
-        let duplicate = kept
-            .iter()
-            .any(|&j| same_instance(pi, &poses[j].0, min_translation_m, min_rotation_rad, continuous, discrete));
+        let duplicate = kept.iter().any(|&j| same(pi, &poses[j].0));
         if !duplicate {
             kept.push(i);
         }
@@ -109,8 +100,7 @@ pub fn suppress_duplicates(
 /// Whether poses `a` and `b` place one instance: centres within
 /// `min_translation_m` and — for a part without continuous symmetry —
 /// rotations within `min_rotation_rad` (or equivalent under one of
-/// `discrete`, `model_from_model` symmetries). The test of
-/// [`suppress_duplicates`].
+/// `discrete`, `model_from_model` symmetries).
 pub fn same_instance(
     a: &Rigid3,
     b: &Rigid3,
@@ -163,9 +153,12 @@ mod tests {
         let flipped = a * Rigid3::rotation(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
         let far = Rigid3::translation(0.1, 0.0, 0.5);
         let poses = vec![(a, 0.9), (flipped, 0.8), (far, 0.7)];
-        assert_eq!(suppress_duplicates(&poses, 0.01, 0.3, false, &[]), vec![0, 1, 2]);
+        let kept = |continuous: bool, discrete: &[Rigid3]| {
+            suppress_duplicates(&poses, |a, b| same_instance(a, b, 0.01, 0.3, continuous, discrete))
+        };
+        assert_eq!(kept(false, &[]), vec![0, 1, 2]);
         let flip = Rigid3::rotation(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
-        assert_eq!(suppress_duplicates(&poses, 0.01, 0.3, false, &[flip]), vec![0, 2]);
-        assert_eq!(suppress_duplicates(&poses, 0.01, 0.3, true, &[]), vec![0, 2]);
+        assert_eq!(kept(false, &[flip]), vec![0, 2]);
+        assert_eq!(kept(true, &[]), vec![0, 2]);
     }
 }
