@@ -251,7 +251,8 @@ impl LearnedModel {
         let points0: Vec<Point3<f64>> = pyramid.stages[0].points.iter().map(|p| Point3::from(p - centre)).collect();
         let points2: Vec<Point3<f64>> = pyramid.stages[2].points.iter().map(|p| Point3::from(p - centre)).collect();
         let patches = patches_of(&points0, &points2, params.patch_points);
-        let tree0 = KdTree3::new(&points0);
+        let tree0 =
+            KdTree3::with_nearest_grid(&points0, zerobp_core::registration::pac::ICP_REACH_FRAC * diameter_m, voxel0);
         Ok(Self {
             diameter_m,
             centre,

@@ -182,7 +182,11 @@ impl PartModel {
             centroid,
             principal_axes,
             registrar: Box::new(fpfh.clone()),
-            tree: KdTree3::new(&points),
+            tree: KdTree3::with_nearest_grid(
+                &points,
+                zerobp_core::registration::pac::ICP_REACH_FRAC * part.diameter_m,
+                params.pac.voxel_frac * part.diameter_m,
+            ),
             dense_tree: KdTree3::new(part.samples),
             dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)),
             dense_points: part.samples.to_vec(),

@@ -17,6 +17,9 @@ use crate::geometry::transform::Rigid3;
 pub struct KdTree3 {
     tree: Option<ImmutableKdTree<f64, 3>>,
     len: usize,
+    /// Built by [`KdTree3::with_nearest_grid`]: answers
+    /// [`KdTree3::nearest_within`] up to its margin.
+    grid: Option<Box<NearestGrid>>,
 }
 
 impl std::fmt::Debug for KdTree3 {
@@ -44,7 +47,26 @@ impl KdTree3 {
             // Only fails when the index overflows u32 (> 4 G points).
             ImmutableKdTree::new_from_slice(&coords).ok()
         };
-        Self { tree, len: points.len() }
+        Self { tree, len: points.len(), grid: None }
+    }
+
+    /// [`Self::new`] with a [`NearestGrid`] of `cell_m` cells over `points`
+    /// for [`Self::nearest_within`] queries up to `margin_m`: the nearest
+    /// point of a model that ICP asks for thousands of times per pose.
+    pub fn with_nearest_grid(points: &[Point3<f64>], margin_m: f64, cell_m: f64) -> Self {
+        let mut t = Self::new(points);
+        t.grid = NearestGrid::new(points, &t, margin_m, cell_m).map(Box::new);
+        t
+    }
+
+    /// The closest indexed point when it lies within `max_m` (inclusive) of
+    /// `query`, else `None`: the same answer as [`Self::nearest`] filtered
+    /// by distance, from the nearest grid when one covers `max_m`.
+    pub fn nearest_within(&self, query: &Point3<f64>, max_m: f64) -> Option<Neighbour> {
+        match &self.grid {
+            Some(g) if max_m <= g.margin => g.nearest_within(query, max_m),
+            _ => self.nearest(query).filter(|n| n.distance <= max_m),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -110,6 +132,104 @@ impl KdTree3 {
             .into_iter()
             .map(|r| Neighbour { index: r.item as usize, distance: r.distance.sqrt() })
             .collect()
+    }
+}
+
+/// Exact nearest-point queries up to a margin from a uniform grid: each
+/// cell lists the points that can be the nearest of a query inside it (the
+/// points within d₀ + 2h of its centre, d₀ the centre's nearest distance, h
+/// the cell's half diagonal: the nearest of any query in the cell is no
+/// farther than d₀ + h from the query), and none where even the nearest
+/// point is beyond the margin from all of the cell. A query scans its
+/// cell's list, a few dozen points, instead of descending a tree.
+#[derive(Clone)]
+struct NearestGrid {
+    margin: f64,
+    origin: [f64; 3],
+    cell: f64,
+    dims: [usize; 3],
+    /// Per cell (x fastest), the start of its candidates in `candidates`;
+    /// one more entry closes the last cell.
+    starts: Vec<u32>,
+    candidates: Vec<u32>,
+    points: Vec<[f64; 3]>,
+}
+
+impl NearestGrid {
+    /// At most this many cells in all (a larger grid is not built: the
+    /// tree answers).
+    const MAX_CELLS: usize = 4_000_000;
+
+    fn new(points: &[Point3<f64>], tree: &KdTree3, margin: f64, cell: f64) -> Option<Self> {
+        if points.is_empty() || !(margin.is_finite() && margin > 0.0 && cell.is_finite() && cell > 0.0) {
+            return None;
+        }
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let origin = [lo[0] - margin, lo[1] - margin, lo[2] - margin];
+        let dims: [usize; 3] = std::array::from_fn(|a| ((hi[a] - lo[a] + 2.0 * margin) / cell).floor() as usize + 1);
+        if dims.iter().product::<usize>() > Self::MAX_CELLS {
+            return None;
+        }
+        let h = 0.5 * cell * 3f64.sqrt();
+        let mut starts = Vec::with_capacity(dims[0] * dims[1] * dims[2] + 1);
+        let mut candidates: Vec<u32> = Vec::new();
+        starts.push(0);
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let c = Point3::new(
+                        origin[0] + (i as f64 + 0.5) * cell,
+                        origin[1] + (j as f64 + 0.5) * cell,
+                        origin[2] + (k as f64 + 0.5) * cell,
+                    );
+                    let d0 = tree.nearest(&c).map_or(f64::INFINITY, |n| n.distance);
+                    if d0 - h <= margin {
+                        // A hair wider than d₀ + 2h against rounding.
+                        let r = (d0 + 2.0 * h) * (1.0 + 1e-9) + 1e-12;
+                        let mut near: Vec<u32> =
+                            tree.within_unordered(&c, r).into_iter().map(|n| n.index as u32).collect();
+                        near.sort_unstable();
+                        candidates.extend(near);
+                    }
+                    starts.push(u32::try_from(candidates.len()).ok()?);
+                }
+            }
+        }
+        let points = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        Some(Self { margin, origin, cell, dims, starts, candidates, points })
+    }
+
+    fn nearest_within(&self, q: &Point3<f64>, max_m: f64) -> Option<Neighbour> {
+        let mut idx = [0usize; 3];
+        for a in 0..3 {
+            let f = ((q[a] - self.origin[a]) / self.cell).floor();
+            // Outside the grid: farther than the margin from every point.
+            if !(f >= 0.0 && f < self.dims[a] as f64) {
+                return None;
+            }
+            idx[a] = f as usize;
+        }
+        let c = idx[0] + self.dims[0] * (idx[1] + self.dims[1] * idx[2]);
+        let (s, e) = (self.starts[c] as usize, self.starts[c + 1] as usize);
+        let mut best: Option<(f64, u32)> = None;
+        for &i in &self.candidates[s..e] {
+            let p = &self.points[i as usize];
+            let (dx, dy, dz) = (p[0] - q.x, p[1] - q.y, p[2] - q.z);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            if best.is_none_or(|(b, _)| d2 < b) {
+                best = Some((d2, i));
+            }
+        }
+        let (d2, i) = best?;
+        let distance = d2.sqrt();
+        (distance <= max_m).then_some(Neighbour { index: i as usize, distance })
     }
 }
 
@@ -311,6 +431,35 @@ mod tests {
             assert_eq!(within.len(), expected);
             assert!(within.windows(2).all(|w| w[0].distance <= w[1].distance));
         }
+    }
+
+    #[test]
+    fn the_nearest_grid_answers_as_the_tree_does() {
+        // A surface-like cloud (a thin slab), as ICP's model targets are.
+        let pts: Vec<Point3<f64>> =
+            cloud(3000, 6).into_iter().map(|p| Point3::new(p.x, 0.5 * p.y, 0.02 * p.z)).collect();
+        let plain = KdTree3::new(&pts);
+        let gridded = KdTree3::with_nearest_grid(&pts, 0.15, 0.025);
+        assert!(gridded.grid.is_some(), "a grid of this size is built");
+        let mut agreed = 0;
+        for q in cloud(3000, 7) {
+            // On, near and far from the slab, inside and outside the margin.
+            let q = Point3::new(1.6 * q.x - 0.3, 1.6 * q.y - 0.3, 0.5 * q.z - 0.25);
+            for max in [0.01, 0.05, 0.15, 0.4] {
+                let want = plain.nearest(&q).filter(|n| n.distance <= max);
+                let got = gridded.nearest_within(&q, max);
+                assert_eq!(got.map(|n| n.index), want.map(|n| n.index), "{q:?} max {max}");
+                if let (Some(g), Some(w)) = (got, want) {
+                    assert_eq!(g.distance, w.distance);
+                    agreed += 1;
+                }
+            }
+        }
+        assert!(agreed > 3000, "most queries find a point: {agreed}");
+        // Without a grid, and beyond its margin, the tree answers.
+        assert_eq!(plain.nearest_within(&pts[3], 0.0).map(|n| n.index), Some(3));
+        assert!(KdTree3::with_nearest_grid(&[], 0.1, 0.01).nearest_within(&Point3::origin(), 1.0).is_none());
+        assert!(gridded.nearest_within(&Point3::new(f64::NAN, 0.0, 0.0), 0.1).is_none());
     }
 
     #[test]

@@ -239,8 +239,8 @@ fn evaluate(source: &[Point3<f64>], target: &PlaneTarget<'_>, pose: &Rigid3, p: 
     let mut pairs = Vec::with_capacity(source.len());
     for (i, s) in source.iter().enumerate() {
         let x = pose * s;
-        match target.tree().nearest(&x) {
-            Some(nb) if nb.distance <= p.max_correspondence_m => {
+        match target.tree().nearest_within(&x, p.max_correspondence_m) {
+            Some(nb) => {
                 let r = (x - target.points[nb.index]).dot(&target.normals[nb.index]);
                 cost += p.kernel.loss(r.abs().min(p.max_correspondence_m));
                 pairs.push((i, nb.index, r));

@@ -386,7 +386,8 @@ impl PacModel {
             Point3::from(vs.points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / vs.points.len() as f64);
         let centred: Vec<Point3<f64>> = vs.points.iter().map(|p| Point3::from(p - centroid)).collect();
         let side = build_side(centred, normals, backend, voxel, params.model_superpoints);
-        let tree = KdTree3::new(&side.points);
+        // ICP's nearest-point queries reach 0.15 d (the coarse pass).
+        let tree = KdTree3::with_nearest_grid(&side.points, ICP_REACH_FRAC * diameter_m, voxel);
         let inliers = RadiusGrid::new(&side.points, params.inlier_voxels * voxel);
         Ok(Self { side, centroid, diameter_m, voxel_m: voxel, tree, inliers })
     }
@@ -549,6 +550,11 @@ impl Registrar for FpfhRegistrar {
     }
 }
 
+/// The farthest nearest-point query of [`refine_hypotheses`]' ICP (its
+/// coarse pass), as a fraction of the diameter: model trees built with a
+/// [`KdTree3::with_nearest_grid`] of this margin answer every one.
+pub const ICP_REACH_FRAC: f64 = 0.15;
+
 /// The model side of [`refine_hypotheses`]: fine points and normals in the
 /// centred model frame, and the k-d tree over those points.
 #[derive(Debug, Clone, Copy)]
@@ -592,7 +598,7 @@ pub fn refine_hypotheses(
     let Ok(target) = PlaneTarget::with_tree(model.points, model.normals, model.tree) else { return Vec::new() };
     let icp_params = IcpParams { max_correspondence_m: 3.0 * thr, ..IcpParams::for_diameter(diameter_m) };
     let icp_coarse = IcpParams {
-        max_correspondence_m: 0.15 * diameter_m,
+        max_correspondence_m: ICP_REACH_FRAC * diameter_m,
         kernel: crate::registration::icp::RobustKernel::Huber { scale_m: thr },
         ..icp_params
     };
