@@ -806,7 +806,10 @@ mod tests {
     fn a_pose_that_fails_is_searched_around_only_when_nothing_else_picks() {
         // One plate, registered turned: it fails verification, nothing
         // picks, so the search turns it back and that pose is picked.
-        let p = turned(pile_at(vec![at(0.0, 0.0, 0.0, 0.3)]), 0);
+        let mut p = turned(pile_at(vec![at(0.0, 0.0, 0.0, 0.3)]), 0);
+        // The quarter turn of a plate is one of its twins: without them the
+        // search has to find it.
+        p.part.part.near_symmetries.clear();
         let r = run(&p, &PipelineParams::default());
         assert_eq!((r.registrations, r.searched), (1, 1), "{}", brief(&r));
         let pose = picked_pose(&r);

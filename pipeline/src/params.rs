@@ -154,6 +154,10 @@ impl Default for Twins {
             loose: vec![
                 LooseTest { tolerance_frac: 0.03, quantile: 0.9 },
                 LooseTest { tolerance_frac: 0.05, quantile: 0.8 },
+                // Half the surface within 12 % of d: the flips whose
+                // visible side lies on the true one (an end-over-end shaft,
+                // a strip turned over), which ADD-S forgives and ADD not.
+                LooseTest { tolerance_frac: 0.12, quantile: 0.5 },
             ],
             max_order: 12,
             probe_points: 600,
@@ -309,7 +313,7 @@ mod tests {
         let p = PipelineParams::default();
         assert_eq!(p.budget.max_instances, 12);
         assert_eq!(p.second_pass.failed_score, 0.15);
-        assert_eq!(p.twins.loose.len(), 2);
+        assert_eq!(p.twins.loose.len(), 3);
     }
 
     #[test]

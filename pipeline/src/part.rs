@@ -175,18 +175,25 @@ impl PartModel {
         let points = pac.fine_points_in_model();
         let normals = pac.fine_normals().to_vec();
         let near_symmetries = part.mesh.map(|m| near_symmetries(m, part.symmetries, &params.twins)).unwrap_or_default();
-        tracing::info!(part = %what, near_symmetries = near_symmetries.len(), "registration model ready");
+
         let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
         let (centroid, principal_axes) = principal_frame(&points);
+        let tree = KdTree3::with_nearest_grid(
+            &points,
+            zerobp_core::registration::pac::ICP_REACH_FRAC * part.diameter_m,
+            params.pac.voxel_frac * part.diameter_m,
+        );
+        tracing::info!(
+            part = %what,
+            near_symmetries = near_symmetries.len(),
+            nearest_grid_kib = tree.nearest_grid_bytes() / 1024,
+            "registration model ready"
+        );
         Ok(Self {
             centroid,
             principal_axes,
             registrar: Box::new(fpfh.clone()),
-            tree: KdTree3::with_nearest_grid(
-                &points,
-                zerobp_core::registration::pac::ICP_REACH_FRAC * part.diameter_m,
-                params.pac.voxel_frac * part.diameter_m,
-            ),
+            tree,
             dense_tree: KdTree3::new(part.samples),
             dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)),
             dense_points: part.samples.to_vec(),

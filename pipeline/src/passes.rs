@@ -91,6 +91,11 @@ pub fn resolve_near_symmetry(
         let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
             .map(|r| r.target_from_source.inverse())
             .unwrap_or(twin);
+        // A twin that settled back onto the pose is the same answer, less
+        // exactly: it does not replace it.
+        if same_instance(&twin, &pose, model, params) {
+            continue;
+        }
         let sc = score(&twin);
         if sc > best.1 {
             best = (twin, sc);
@@ -581,6 +586,10 @@ mod tests {
         let params = PipelineParams::default();
         let mut off = params.clone();
         off.verify.rescue_below = 0.0;
+        // The search alone: the flip is also one of the bracket's twins,
+        // which would turn it back before any search.
+        let twins = std::mem::take(&mut model.near_symmetries);
+        assert!(!twins.is_empty(), "the bracket's half turns are loose symmetries");
         for wrong in [about(c.coords, 0.55), about(axis, std::f64::consts::PI)] {
             model.registrar = Box::new(Answers(wrong));
             let (kept, low) = register_pixels(&df, &pixels, &model, &off).expect("a pose");

@@ -59,6 +59,11 @@ impl KdTree3 {
         t
     }
 
+    /// Bytes held by the nearest grid (0 without one).
+    pub fn nearest_grid_bytes(&self) -> usize {
+        self.grid.as_ref().map_or(0, |g| 4 * (g.starts.len() + g.candidates.len()) + 24 * g.points.len())
+    }
+
     /// The closest indexed point when it lies within `max_m` (inclusive) of
     /// `query`, else `None`: the same answer as [`Self::nearest`] filtered
     /// by distance, from the nearest grid when one covers `max_m`.
