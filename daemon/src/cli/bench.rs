@@ -279,6 +279,39 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         baseline: b,
     });
 
+    // ICP against a part model's surface (2 k points, as the pipeline's
+    // fine model points), its tree with the nearest grid against without:
+    // the same answer, the queries from the grid.
+    let model = reference_mesh.sample_surface(2000, 6);
+    let gridded = KdTree3::with_nearest_grid(
+        &model.points,
+        zerobp_core::registration::pac::ICP_REACH_FRAC * diameter,
+        0.025 * diameter,
+    );
+    let plain = KdTree3::new(&model.points);
+    let with_grid = PlaneTarget::with_tree(&model.points, &model.normals, &gridded)?;
+    let without = PlaneTarget::with_tree(&model.points, &model.normals, &plain)?;
+    let (mut r_grid, mut r_tree) = (None, None);
+    let (a, b) = interleaved(
+        reps.min(9),
+        || r_grid = icp_point_to_plane(&source, &with_grid, &start, &params).ok(),
+        || r_tree = icp_point_to_plane(&source, &without, &start, &params).ok(),
+    );
+    let same = match (&r_grid, &r_tree) {
+        (Some(g), Some(t)) => g.target_from_source == t.target_from_source && g.iterations == t.iterations,
+        _ => false,
+    };
+    anyhow::ensure!(same, "ICP with the nearest grid gave {r_grid:?}, without it {r_tree:?}: the grid must be exact");
+    rows.push(Row {
+        name: format!(
+            "ICP onto a 2 k-point model with the nearest grid ({} KiB; the same pose as the k-d tree's)",
+            gridded.nearest_grid_bytes() / 1024
+        ),
+        ours: a,
+        baseline_name: "the same ICP on the k-d tree alone",
+        baseline: b,
+    });
+
     // Inlier count: 5 k surface points a little off the 20 k target, at a
     // 1 %-of-diameter radius (the twin judge's), by the fixed-radius grid
     // against the k-d tree's nearest-point test.
