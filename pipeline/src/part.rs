@@ -175,7 +175,6 @@ impl PartModel {
         let points = pac.fine_points_in_model();
         let normals = pac.fine_normals().to_vec();
         let near_symmetries = part.mesh.map(|m| near_symmetries(m, part.symmetries, &params.twins)).unwrap_or_default();
-
         let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
         let (centroid, principal_axes) = principal_frame(&points);
         let tree = KdTree3::with_nearest_grid(

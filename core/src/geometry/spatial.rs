@@ -11,6 +11,7 @@ use std::num::NonZeroUsize;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Point3;
 
+use crate::geometry::mesh::Aabb;
 use crate::geometry::transform::Rigid3;
 
 /// A k-d tree over a fixed set of points; items are indices into that set.
@@ -140,6 +141,11 @@ impl KdTree3 {
     }
 }
 
+/// The position of cell `c` in a grid of `dims` cells stored x fastest.
+fn cell_index(dims: [usize; 3], c: [usize; 3]) -> usize {
+    (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+}
+
 /// Exact nearest-point queries up to a margin from a uniform grid: each
 /// cell lists the points that can be the nearest of a query inside it (the
 /// points within d₀ + 2h of its centre, d₀ the centre's nearest distance, h
@@ -166,17 +172,10 @@ impl NearestGrid {
     const MAX_CELLS: usize = 4_000_000;
 
     fn new(points: &[Point3<f64>], tree: &KdTree3, margin: f64, cell: f64) -> Option<Self> {
-        if points.is_empty() || !(margin.is_finite() && margin > 0.0 && cell.is_finite() && cell > 0.0) {
+        if !(margin.is_finite() && margin > 0.0 && cell.is_finite() && cell > 0.0) {
             return None;
         }
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let Aabb { min: lo, max: hi } = Aabb::of(points)?;
         let origin = [lo[0] - margin, lo[1] - margin, lo[2] - margin];
         let dims: [usize; 3] = std::array::from_fn(|a| ((hi[a] - lo[a] + 2.0 * margin) / cell).floor() as usize + 1);
         if dims.iter().product::<usize>() > Self::MAX_CELLS {
@@ -221,7 +220,7 @@ impl NearestGrid {
             }
             idx[a] = f as usize;
         }
-        let c = idx[0] + self.dims[0] * (idx[1] + self.dims[1] * idx[2]);
+        let c = cell_index(self.dims, idx);
         let (s, e) = (self.starts[c] as usize, self.starts[c + 1] as usize);
         let mut best: Option<(f64, u32)> = None;
         for &i in &self.candidates[s..e] {
@@ -280,13 +279,8 @@ impl RadiusGrid {
         if points.is_empty() || !(radius.is_finite() && radius > 0.0) {
             return empty;
         }
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let Some(Aabb { min, max: hi }) = Aabb::of(points) else { return empty };
+        let lo = [min.x, min.y, min.z];
         let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
         // Just over 2 r, so that rounding never lets a ball reach past the
         // two cells per axis a query looks at.
@@ -320,7 +314,7 @@ impl RadiusGrid {
     }
 
     fn index(&self, c: [usize; 3]) -> usize {
-        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+        cell_index(self.dims, c)
     }
 
     /// The radius the grid answers for.
