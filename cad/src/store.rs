@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use zerobp_core::geometry::mesh::{Aabb, SurfaceSamples, TriMesh};
 use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries};
+use zerobp_core::geometry::twins::{TWIN_BLOCK, TWIN_ROW, TwinSearch, near_symmetries, twins_to_rows};
 use zerobp_core::registration::pyramid::{Pyramid, PyramidError, PyramidParams, build_pyramid};
 
 use crate::load::{LoadError, Units, load_mesh_bytes, sha256_hex};
@@ -188,10 +189,12 @@ pub fn prepare_body(mesh: &TriMesh, params: &PrepareParams) -> Result<ModelBody,
             data: rows.iter().flatten().copied().collect(),
         });
     }
+    let symmetries = detect_symmetries(mesh, &params.symmetry);
+    descriptors.push(twin_block(mesh, &symmetries));
     Ok(ModelBody {
         vertices: mesh.vertices().to_vec(),
         triangles: mesh.triangles().to_vec(),
-        symmetries: detect_symmetries(mesh, &params.symmetry),
+        symmetries,
         diameter_m,
         aabb: mesh.aabb(),
         area_m2: mesh.area(),
@@ -199,6 +202,28 @@ pub fn prepare_body(mesh: &TriMesh, params: &PrepareParams) -> Result<ModelBody,
         pyramid,
         descriptors,
     })
+}
+
+/// The near-symmetric twins of the pipeline's default search, as a
+/// descriptor block: as long to find as the rest of a part, so loading it
+/// does not search them again.
+pub fn twin_block(mesh: &TriMesh, symmetries: &Symmetries) -> DescriptorBlock {
+    let search = TwinSearch::default();
+    let twins = near_symmetries(mesh, symmetries, &search);
+    DescriptorBlock {
+        backend: TWIN_BLOCK.into(),
+        backend_version: search.cache_version(),
+        stage: 0,
+        rows: twins.len() as u32,
+        dim: TWIN_ROW as u32,
+        data: twins_to_rows(&twins),
+    }
+}
+
+/// Whether `body` caches the twins of the default search.
+pub fn has_twin_block(body: &ModelBody) -> bool {
+    let version = TwinSearch::default().cache_version();
+    body.descriptors.iter().any(|b| b.backend == TWIN_BLOCK && b.backend_version == version)
 }
 
 /// Encodes an artifact (layout in the module docs).
@@ -375,6 +400,13 @@ impl ModelStore {
             Err(_) => Staleness::Missing,
             Ok(bytes) => match decode(&bytes) {
                 Ok(model) => match freshness(&model.header, &sha256_hex(&source), params, units) {
+                    // Valid, but from before the twins were cached: add them.
+                    None if !has_twin_block(&model.body) => {
+                        if let Ok(mesh) = model.body.mesh() {
+                            return self.add_descriptors(&name, vec![twin_block(&mesh, &model.body.symmetries)]);
+                        }
+                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
+                    }
                     None => {
                         return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                     }
@@ -595,6 +627,27 @@ mod tests {
         // No temporary files are left behind.
         let names: Vec<_> = std::fs::read_dir(store.dir()).expect("ls").flatten().map(|e| e.file_name()).collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[test]
+    fn twins_are_cached_and_added_to_an_artifact_from_before() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mesh = dir.path().join("part.stl");
+        write_box(&mesh, 40.0);
+        let store = ModelStore::open(dir.path()).expect("open");
+        let first = store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
+        assert!(has_twin_block(&first.model.body), "prepared with its twins");
+        // An artifact written before twins were cached: same key, no block.
+        let mut old = first.model.clone();
+        old.body.descriptors.retain(|b| b.backend != TWIN_BLOCK);
+        assert!(!has_twin_block(&old.body));
+        write_atomic(&store.path_of("part"), &encode(&old)).expect("write");
+        assert_eq!(store.load("part", Some(&quick())).expect("load").model, old, "loads as it is");
+        // Preparing it again adds the block and keeps everything else.
+        let again = store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
+        assert!(has_twin_block(&again.model.body));
+        assert_eq!(again.model, first.model);
+        assert_eq!(store.load("part", Some(&quick())).expect("load").model, first.model, "written");
     }
 
     #[test]

@@ -10,6 +10,8 @@
 use serde::{Deserialize, Serialize};
 use zerobp_core::frame::bin::BinParams;
 use zerobp_core::frame::segment::SegmentParams;
+pub use zerobp_core::geometry::twins::LooseTest;
+use zerobp_core::geometry::twins::TwinSearch;
 use zerobp_core::registration::pac::PacParams;
 
 /// Everything the pipeline can be tuned by.
@@ -111,15 +113,6 @@ impl Default for SecondPass {
     }
 }
 
-/// One loose symmetry test of the twin search: `quantile` of the surface
-/// within `tolerance_frac` of the diameter.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LooseTest {
-    pub tolerance_frac: f64,
-    pub quantile: f64,
-}
-
 /// Near-symmetric twins: rotations that map most of the surface onto
 /// itself without being symmetries.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,24 +143,31 @@ pub struct Twins {
 
 impl Default for Twins {
     fn default() -> Self {
+        // The search the model store caches at prepare time.
+        let search = TwinSearch::default();
         Self {
-            loose: vec![
-                LooseTest { tolerance_frac: 0.03, quantile: 0.9 },
-                LooseTest { tolerance_frac: 0.05, quantile: 0.8 },
-                // Half the surface within 12 % of d: the flips whose
-                // visible side lies on the true one (an end-over-end shaft,
-                // a strip turned over), which ADD-S forgives and ADD not.
-                LooseTest { tolerance_frac: 0.12, quantile: 0.5 },
-            ],
-            max_order: 12,
-            probe_points: 600,
-            reference_points: 8000,
+            loose: search.loose,
+            max_order: search.max_order,
+            probe_points: search.probe_points,
+            reference_points: search.reference_points,
             judge_tol_frac: 0.01,
             judge_tol_min_m: 0.001,
             judge_min_facing_cos: 0.34,
             judge_probe_points: 3000,
             icp_voxel_frac: 0.045,
             icp_correspondence_frac: 0.05,
+        }
+    }
+}
+
+impl Twins {
+    /// The search for the twins (the settings above the judge's).
+    pub fn search(&self) -> TwinSearch {
+        TwinSearch {
+            loose: self.loose.clone(),
+            max_order: self.max_order,
+            probe_points: self.probe_points,
+            reference_points: self.reference_points,
         }
     }
 }

@@ -11,8 +11,9 @@ use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use zerobp_core::geometry::mesh::TriMesh;
 use zerobp_core::geometry::spatial::{KdTree3, RadiusGrid};
-use zerobp_core::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns};
+use zerobp_core::geometry::symmetry::Symmetries;
 use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::geometry::twins::{TWIN_BLOCK, TWIN_ROW, near_symmetries, twins_from_rows};
 use zerobp_core::grasp::{Gripper, PickModel, PickParams};
 use zerobp_core::registration::pac::{
     DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, PacResult, Precomputed, Registrar,
@@ -83,9 +84,10 @@ pub struct PreparedPart<'a> {
     pub normals: &'a [Vector3<f64>],
     pub diameter_m: f64,
     pub symmetries: &'a Symmetries,
-    /// The validated mesh, for the near-symmetry search (none: no twins).
+    /// The validated mesh, for the twin search when no cached block fits
+    /// (none and no block: no twins).
     pub mesh: Option<&'a TriMesh>,
-    /// Descriptor blocks cached with the model (FPFH, learned backbone).
+    /// Blocks cached with the model (FPFH, learned backbone, twins).
     pub descriptors: &'a [DescriptorBlock],
 }
 
@@ -174,7 +176,7 @@ impl PartModel {
             .map_err(|source| PartError::Pac { part: what.to_string(), source })?;
         let points = pac.fine_points_in_model();
         let normals = pac.fine_normals().to_vec();
-        let near_symmetries = part.mesh.map(|m| near_symmetries(m, part.symmetries, &params.twins)).unwrap_or_default();
+        let (near_symmetries, twins_cached) = twins_of(part, &params.twins);
         let fpfh = Arc::new(FpfhRegistrar { model: pac, params: params.pac });
         let (centroid, principal_axes) = principal_frame(&points);
         let tree = KdTree3::with_nearest_grid(
@@ -185,6 +187,7 @@ impl PartModel {
         tracing::info!(
             part = %what,
             near_symmetries = near_symmetries.len(),
+            twins_cached,
             nearest_grid_kib = tree.nearest_grid_bytes() / 1024,
             "registration model ready"
         );
@@ -238,31 +241,22 @@ fn principal_frame(points: &[Point3<f64>]) -> (Point3<f64>, Matrix3<f64>) {
     (centroid, (scatter / n.max(1) as f64).symmetric_eigen().eigenvectors)
 }
 
-/// The rotations of `mesh` that pass one of the loose symmetry tests of
-/// `twins` but are not among its `exact` symmetries.
-pub fn near_symmetries(mesh: &TriMesh, exact: &Symmetries, twins: &Twins) -> Vec<Rigid3> {
-    if !exact.continuous.is_empty() {
-        return Vec::new();
+/// The part's twins for `twins`: its cached block when the store made it
+/// with this search, else searched on its mesh now (none without a mesh),
+/// and whether they came from the cache.
+pub fn twins_of(part: &PreparedPart<'_>, twins: &Twins) -> (Vec<Rigid3>, bool) {
+    let search = twins.search();
+    let version = search.cache_version();
+    let cached = part
+        .descriptors
+        .iter()
+        .filter(|b| b.backend == TWIN_BLOCK && b.backend_version == version && b.dim as usize == TWIN_ROW)
+        .find_map(|b| twins_from_rows(&b.data));
+    match (cached, part.mesh) {
+        (Some(t), _) => (t, true),
+        (None, Some(m)) => (near_symmetries(m, part.symmetries, &search), false),
+        (None, None) => (Vec::new(), false),
     }
-    let mut out: Vec<Rigid3> = Vec::new();
-    for t in &twins.loose {
-        let loose = SymmetryParams {
-            tolerance_frac: t.tolerance_frac,
-            quantile: t.quantile,
-            max_order: twins.max_order,
-            probe_points: twins.probe_points,
-            reference_points: twins.reference_points,
-            ..Default::default()
-        };
-        let found = detect_symmetries(mesh, &loose).discrete;
-        for s in found.into_iter().chain(principal_turns(mesh, &loose)) {
-            let known = |e: &Rigid3| e.rotation.angle_to(&s.rotation) < 0.05;
-            if !exact.discrete.iter().any(known) && !out.iter().any(known) {
-                out.push(s);
-            }
-        }
-    }
-    out
 }
 /// A part ready for a cycle: its registration model, grasps and gripper.
 #[derive(Debug)]

@@ -226,7 +226,7 @@ fn fault_matrix() {
     rows.push(("CAD install killed midway", row));
 
     // A configured part whose model file is missing: Fault(Model) for it,
-    // served within a second of installing it.
+    // served once it is installed (noticed within a second, then loaded).
     let mut row = Row { injected: "1 part without its model file".into(), ..Row::default() };
     let (l, sum) = session(&["--part", "2"], 2, &mut seq);
     assert!(l.iter().all(|l| l["code"] == 201), "Fault(Model): {l:?}");
@@ -235,7 +235,9 @@ fn fault_matrix() {
     let t = Instant::now();
     let o = zerobp().args(["cad", "install", part.to_str().expect("utf8"), "--id", "2", "--store", s]).output();
     assert!(o.expect("install").status.success());
-    daemon.wait_log("now serving the newly installed model part_id=2", 1, Duration::from_secs(10));
+    // The time is measured and reported above; the limit only has to hold
+    // a debug build loading the part while other tests share the cores.
+    daemon.wait_log("now serving the newly installed model part_id=2", 1, Duration::from_secs(30));
     let (l, sum) = session(&["--part", "2"], 1, &mut seq);
     row.recover_ms = Some(t.elapsed().as_secs_f64() * 1e3 - l[0]["round_trip_ms"].as_f64().unwrap_or(0.0));
     assert!(ok_or_nopick(&l[0]), "{l:?}");

@@ -1,6 +1,6 @@
 //! Geometry: rigid transforms, the pinhole camera, nearest-neighbour search,
-//! point clouds, weighted SVD, planes, validated meshes and their
-//! symmetries — what every later stage is built from.
+//! point clouds, weighted SVD, planes, validated meshes, their
+//! symmetries and near-symmetric twins — what every later stage is built from.
 
 pub mod camera;
 pub mod cloud;
@@ -9,4 +9,5 @@ pub mod plane;
 pub mod spatial;
 pub mod symmetry;
 pub mod transform;
+pub mod twins;
 pub mod wsvd;

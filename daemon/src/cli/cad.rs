@@ -24,8 +24,8 @@ pub enum CadCommand {
     /// picture of the part from the six axis views with the grasps drawn.
     Grasps(GraspsArgs),
     /// Install (or update) a part for a PLC part id in the field: validate,
-    /// prepare, verify, then switch atomically; a running daemon takes it
-    /// within a second, without a restart.
+    /// prepare, verify, then switch atomically; a running daemon notices it
+    /// within a second and switches once it has loaded it, without a restart.
     Install(InstallArgs),
     /// The installed parts (manifest.json), each verified against its sha256.
     Installed(ListArgs),
@@ -249,7 +249,7 @@ fn install(a: InstallArgs) -> Result<()> {
     })
     .with_context(|| format!("installing {} as part {} (nothing was changed)", a.mesh.display(), a.id))?;
     println!(
-        "part {} = {} (model {}) installed in {:.2} s{}; a running daemon switches to it within a second",
+        "part {} = {} (model {}) installed in {:.2} s{}; a running daemon notices it within a second and switches once it has loaded it",
         a.id,
         done.name,
         done.model,
@@ -386,12 +386,22 @@ fn info(a: InfoArgs) -> Result<()> {
         }
         // The twins the pipeline judges each pose against: rotations that
         // map most of the surface onto itself without being symmetries.
-        let twins = zerobp_pipeline::part::near_symmetries(
-            &mesh,
-            &prepared.model.body.symmetries,
-            &zerobp_pipeline::PipelineParams::default().twins,
-        );
-        println!("near-symmetric twins judged per pose: {}", twins.len());
+        let body = &prepared.model.body;
+        let view = zerobp_pipeline::PreparedPart {
+            samples: &body.samples.points,
+            normals: &body.samples.normals,
+            diameter_m: body.diameter_m,
+            symmetries: &body.symmetries,
+            mesh: Some(&mesh),
+            descriptors: &body.descriptors,
+        };
+        let (twins, cached) = zerobp_pipeline::part::twins_of(&view, &zerobp_pipeline::PipelineParams::default().twins);
+        let from = if cached {
+            "cached in the artifact"
+        } else {
+            "searched now: not cached in this artifact, `zerobp cad prepare` caches them"
+        };
+        println!("near-symmetric twins judged per pose: {} ({from})", twins.len());
         for t in twins {
             let w = t.rotation.scaled_axis();
             let angle = w.norm();
