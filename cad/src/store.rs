@@ -400,10 +400,17 @@ impl ModelStore {
             Err(_) => Staleness::Missing,
             Ok(bytes) => match decode(&bytes) {
                 Ok(model) => match freshness(&model.header, &sha256_hex(&source), params, units) {
-                    // Valid, but from before the twins were cached: add them.
+                    // Valid, but its twins are from another search, or from
+                    // before they were cached: search them again.
                     None if !has_twin_block(&model.body) => {
                         if let Ok(mesh) = model.body.mesh() {
-                            return self.add_descriptors(&name, vec![twin_block(&mesh, &model.body.symmetries)]);
+                            let mut model = model;
+                            model.body.descriptors.retain(|b| b.backend != TWIN_BLOCK);
+                            model.body.descriptors.push(twin_block(&mesh, &model.body.symmetries));
+                            let bytes = encode(&model);
+                            write_atomic(&path, &bytes)
+                                .map_err(|source| StoreError::Write { path: path.clone(), source })?;
+                            return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                         }
                         return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
                     }
@@ -641,6 +648,13 @@ mod tests {
         let mut old = first.model.clone();
         old.body.descriptors.retain(|b| b.backend != TWIN_BLOCK);
         assert!(!has_twin_block(&old.body));
+        // Or with twins of another search: replaced, not kept beside.
+        let mut other = first.model.clone();
+        other.body.descriptors.iter_mut().filter(|b| b.backend == TWIN_BLOCK).for_each(|b| b.backend_version += "-old");
+        assert!(!has_twin_block(&other.body));
+        write_atomic(&store.path_of("part"), &encode(&other)).expect("write");
+        let again = store.prepare(&mesh, None, Units::Millimetres, &quick()).expect("prepare");
+        assert_eq!(again.model, first.model, "the other search's block replaced");
         write_atomic(&store.path_of("part"), &encode(&old)).expect("write");
         assert_eq!(store.load("part", Some(&quick())).expect("load").model, old, "loads as it is");
         // Preparing it again adds the block and keeps everything else.

@@ -125,6 +125,9 @@ pub struct Twins {
     /// Probe and reference samples of the loose tests.
     pub probe_points: usize,
     pub reference_points: usize,
+    /// Turns about an axis continuous under a loose test only, every this
+    /// many degrees, are twins too (0 = none).
+    pub continuous_step_deg: f64,
     /// Agreement tolerance when a twin is judged: this fraction of the
     /// diameter, at least `judge_tol_min_m`.
     pub judge_tol_frac: f64,
@@ -150,6 +153,7 @@ impl Default for Twins {
             max_order: search.max_order,
             probe_points: search.probe_points,
             reference_points: search.reference_points,
+            continuous_step_deg: search.continuous_step_deg,
             judge_tol_frac: 0.01,
             judge_tol_min_m: 0.001,
             judge_min_facing_cos: 0.34,
@@ -168,6 +172,7 @@ impl Twins {
             max_order: self.max_order,
             probe_points: self.probe_points,
             reference_points: self.reference_points,
+            continuous_step_deg: self.continuous_step_deg,
         }
     }
 }

@@ -499,7 +499,7 @@ fn close_group(generators: &[Rigid3], probe: &Probe) -> Vec<Rigid3> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::geometry::mesh::TriMesh;
 

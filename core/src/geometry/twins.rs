@@ -14,7 +14,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::mesh::TriMesh;
-use crate::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns};
+use crate::geometry::symmetry::{Symmetries, SymmetryParams, detect_symmetries, principal_turns, rotation_about};
 use crate::geometry::transform::Rigid3;
 
 /// The descriptor-block backend name the store files twins under.
@@ -42,6 +42,11 @@ pub struct TwinSearch {
     /// Probe and reference samples of the loose tests.
     pub probe_points: usize,
     pub reference_points: usize,
+    /// An axis that a loose test finds continuous but the exact ones do not
+    /// (a shaft whose flats or threads decide its roll) gives the turns
+    /// about it every this many degrees, alone and after each of that
+    /// test's flips, as twins (0 = none).
+    pub continuous_step_deg: f64,
 }
 
 impl Default for TwinSearch {
@@ -58,6 +63,9 @@ impl Default for TwinSearch {
             max_order: 12,
             probe_points: 600,
             reference_points: 8000,
+            // Every 45°: on the dev suite as good as every 20° or 30°
+            // (AR 0.597, 0.597, 0.593 against 0.581 without).
+            continuous_step_deg: 45.0,
         }
     }
 }
@@ -70,12 +78,17 @@ impl TwinSearch {
         let loose: Vec<String> =
             self.loose.iter().map(|t| format!("{:e}@{:e}", t.tolerance_frac, t.quantile)).collect();
         format!(
-            "twins-1;loose={};max_order={};probe={};reference={};seed={:x}",
+            "twins-1;loose={};max_order={};probe={};reference={};seed={:x}{}",
             loose.join(","),
             self.max_order,
             self.probe_points,
             self.reference_points,
-            SymmetryParams::default().seed
+            SymmetryParams::default().seed,
+            if self.continuous_step_deg > 0.0 {
+                format!(";roll={:e}", self.continuous_step_deg)
+            } else {
+                String::new()
+            }
         )
     }
 }
@@ -97,8 +110,20 @@ pub fn near_symmetries(mesh: &TriMesh, exact: &Symmetries, search: &TwinSearch) 
             reference_points: search.reference_points,
             ..Default::default()
         };
-        let found = detect_symmetries(mesh, &loose).discrete;
-        for s in found.into_iter().chain(principal_turns(mesh, &loose)) {
+        let found = detect_symmetries(mesh, &loose);
+        let mut candidates = found.discrete.clone();
+        candidates.extend(principal_turns(mesh, &loose));
+        if search.continuous_step_deg > 0.0 {
+            let n = (360.0 / search.continuous_step_deg).round().max(2.0) as usize;
+            for c in &found.continuous {
+                for k in 1..n {
+                    let roll = rotation_about(&c.axis, &c.point, std::f64::consts::TAU * k as f64 / n as f64);
+                    candidates.push(roll);
+                    candidates.extend(found.discrete.iter().map(|f| roll * f));
+                }
+            }
+        }
+        for s in candidates {
             let known = |e: &Rigid3| e.rotation.angle_to(&s.rotation) < 0.05;
             if !exact.discrete.iter().any(known) && !out.iter().any(known) {
                 out.push(s);
@@ -157,11 +182,7 @@ mod tests {
     #[test]
     fn rows_round_trip_exactly_at_their_precision() {
         let twins = vec![
-            crate::geometry::symmetry::rotation_about(
-                &Vector3::new(0.3, -0.2, 0.9),
-                &Point3::new(0.01, 0.02, -0.005),
-                2.1,
-            ),
+            rotation_about(&Vector3::new(0.3, -0.2, 0.9), &Point3::new(0.01, 0.02, -0.005), 2.1),
             Rigid3::identity(),
         ];
         let once = twins_from_rows(&twins_to_rows(&twins)).expect("whole rows");
@@ -186,6 +207,30 @@ mod tests {
     }
 
     #[test]
+    fn a_keyed_shaft_has_its_rolls_as_twins() {
+        // A shaft (r 10 mm, 60 mm long) with a 3 mm key along half its
+        // length: continuous only loosely, its roll decided by the key.
+        let key = TriMesh::cuboid(Point3::new(0.0095, -0.0015, -0.015), Point3::new(0.0115, 0.0015, 0.015));
+        let mesh = crate::geometry::symmetry::tests::prism(180, 0.01, 0.06, Point3::origin()).merged(&key);
+        let exact = detect_symmetries(&mesh, &SymmetryParams::default());
+        assert!(exact.continuous.is_empty(), "{}", exact.summary());
+        let rolls = |twins: &[Rigid3], deg: f64| {
+            let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians());
+            twins.iter().any(|t| t.rotation.angle_to(&r) < 0.05)
+        };
+        let without = near_symmetries(&mesh, &exact, &quick());
+        let with = near_symmetries(&mesh, &exact, &TwinSearch { continuous_step_deg: 30.0, ..quick() });
+        assert!(!rolls(&without, 150.0), "no roll of 150° without the step");
+        for deg in [30.0, 60.0, 150.0, 210.0, 330.0] {
+            assert!(rolls(&with, deg), "the roll of {deg}° is a twin");
+        }
+        assert!(with.len() > without.len() + 5, "{} against {}", with.len(), without.len());
+        for t in &with {
+            assert!(!exact.discrete.iter().any(|e| e.rotation.angle_to(&t.rotation) < 0.05), "not a symmetry");
+        }
+    }
+
+    #[test]
     fn cache_version_changes_with_every_setting() {
         let d = TwinSearch::default();
         let mut other = d.clone();
@@ -194,7 +239,15 @@ mod tests {
         order.max_order = 6;
         let mut fewer = d.clone();
         fewer.loose.pop();
-        let keys = [d.cache_version(), other.cache_version(), order.cache_version(), fewer.cache_version()];
+        let mut roll = d.clone();
+        roll.continuous_step_deg += 15.0;
+        let keys = [
+            d.cache_version(),
+            other.cache_version(),
+            order.cache_version(),
+            fewer.cache_version(),
+            roll.cache_version(),
+        ];
         for (i, a) in keys.iter().enumerate() {
             for b in &keys[i + 1..] {
                 assert_ne!(a, b);
