@@ -28,7 +28,8 @@ pub struct PipelineParams {
     pub budget: Budget,
     /// The second registration pass: merges, remainders, splits.
     pub second_pass: SecondPass,
-    /// Near-symmetric twins: found at load time, settled per pose.
+    /// Near-symmetric twins: found when a part is prepared (cached in the
+    /// store; searched at load when these settings differ), settled per pose.
     pub twins: Twins,
     /// Verification and duplicate suppression.
     pub verify: Verify,
@@ -118,7 +119,7 @@ impl Default for SecondPass {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Twins {
-    /// The loose tests at load time (a rotation passing any is a twin).
+    /// The loose tests of the search (a rotation passing any is a twin).
     pub loose: Vec<LooseTest>,
     /// Highest order of the cyclic groups searched.
     pub max_order: u32,

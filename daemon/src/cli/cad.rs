@@ -399,7 +399,7 @@ fn info(a: InfoArgs) -> Result<()> {
         let from = if cached {
             "cached in the artifact"
         } else {
-            "searched now: not cached in this artifact, `zerobp cad prepare` caches them"
+            "searched now: not cached in this artifact; `zerobp cad prepare` caches them (for an installed part, `zerobp cad install` again)"
         };
         println!("near-symmetric twins judged per pose: {} ({from})", twins.len());
         for t in twins {

@@ -357,6 +357,13 @@ impl Loader {
             PickModel::new(&g.grasps, &body.symmetries, g.continuous_steps, g.approach, body.samples.points.clone())
                 .with_context(|| format!("grasps of '{name}'"))?;
         crate::parts::drop_unsupported_cups(&mut pick, &g.gripper, name);
+        if !zerobp_cad::store::has_twin_block(&body) {
+            tracing::warn!(
+                model = %name,
+                "the near-symmetric twins are not cached in this model's artifact (an older zerobp prepared it): \
+                 they are searched at every load; install the part again (zerobp cad install) to cache them"
+            );
+        }
         let part = part_from_body(&body, &self.params, self.graphs.as_ref(), name)?;
         tracing::info!(part_id, model = %name, backend = part.backend_name(), grasps = pick.grasps().len(), "loaded ({})", g.from);
         Ok(PickablePart { part, pick: BTreeMap::from([(0, pick)]), gripper: g.gripper })
