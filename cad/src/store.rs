@@ -399,23 +399,22 @@ impl ModelStore {
         let staleness = match std::fs::read(&path) {
             Err(_) => Staleness::Missing,
             Ok(bytes) => match decode(&bytes) {
-                Ok(model) => match freshness(&model.header, &sha256_hex(&source), params, units) {
-                    // Valid, but its twins are from another search, or from
-                    // before they were cached: search them again.
-                    None if !has_twin_block(&model.body) => {
-                        if let Ok(mesh) = model.body.mesh() {
-                            let mut model = model;
+                Ok(mut model) => match freshness(&model.header, &sha256_hex(&source), params, units) {
+                    None => {
+                        // Valid, but its twins are from another search, or
+                        // from before they were cached: search them again.
+                        let mut artifact_bytes = bytes.len() as u64;
+                        if !has_twin_block(&model.body)
+                            && let Ok(mesh) = model.body.mesh()
+                        {
                             model.body.descriptors.retain(|b| b.backend != TWIN_BLOCK);
                             model.body.descriptors.push(twin_block(&mesh, &model.body.symmetries));
                             let bytes = encode(&model);
                             write_atomic(&path, &bytes)
                                 .map_err(|source| StoreError::Write { path: path.clone(), source })?;
-                            return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
+                            artifact_bytes = bytes.len() as u64;
                         }
-                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
-                    }
-                    None => {
-                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes: bytes.len() as u64 });
+                        return Ok(Prepared { model, path, rebuilt: None, artifact_bytes });
                     }
                     Some(s) => s,
                 },

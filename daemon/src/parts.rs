@@ -11,6 +11,7 @@ use nalgebra::{Point3, Vector3};
 use zerobp_cad::grasps::{DEFAULT_CONTINUOUS_STEPS, GraspFile, read_grasp_file};
 use zerobp_cad::load::{Units, load_mesh};
 use zerobp_cad::store::{ModelBody, PrepareParams, prepare_body};
+use zerobp_core::geometry::mesh::TriMesh;
 use zerobp_core::geometry::symmetry::Symmetries;
 use zerobp_core::grasp::{ApproachLimits, AutoGraspParams, Grasp, Gripper};
 use zerobp_learned::PacGraphs;
@@ -26,6 +27,19 @@ pub fn read_pipeline_params(path: &Path) -> Result<PipelineParams> {
         .with_context(|| format!("{}: not a valid parameter file (see zerobp estimate --print-params)", path.display()))
 }
 
+/// The pipeline's view of a prepared body (`mesh`: its validated mesh, for
+/// the twin search when the body does not cache the twins).
+pub fn prepared_view<'a>(body: &'a ModelBody, mesh: Option<&'a TriMesh>) -> PreparedPart<'a> {
+    PreparedPart {
+        samples: &body.samples.points,
+        normals: &body.samples.normals,
+        diameter_m: body.diameter_m,
+        symmetries: &body.symmetries,
+        mesh,
+        descriptors: &body.descriptors,
+    }
+}
+
 /// The part of a prepared body, with the learned backend when `graphs` is
 /// given and the part fits the network (else FPFH, with a warning).
 pub fn part_from_body(
@@ -35,14 +49,7 @@ pub fn part_from_body(
     what: &str,
 ) -> Result<PartModel> {
     let mesh = body.mesh().ok();
-    let view = PreparedPart {
-        samples: &body.samples.points,
-        normals: &body.samples.normals,
-        diameter_m: body.diameter_m,
-        symmetries: &body.symmetries,
-        mesh: mesh.as_ref(),
-        descriptors: &body.descriptors,
-    };
+    let view = prepared_view(body, mesh.as_ref());
     let mut part = PartModel::new(&view, params, what)?;
     if let Some(g) = graphs {
         // A part the network cannot take (e.g. its pyramid exceeds the

@@ -152,8 +152,8 @@ pub fn twins_from_rows(rows: &[f32]) -> Option<Vec<Rigid3>> {
         return None;
     }
     rows.chunks_exact(TWIN_ROW)
-        .map(|r| {
-            let r = r.iter().map(|&x| f64::from(x)).collect::<Vec<_>>();
+        .map(|row| {
+            let r: [f64; TWIN_ROW] = std::array::from_fn(|i| f64::from(row[i]));
             let q = Quaternion::new(r[0], r[1], r[2], r[3]);
             (q.norm() > 0.5)
                 .then(|| Rigid3::from_parts(Translation3::new(r[4], r[5], r[6]), UnitQuaternion::from_quaternion(q)))

@@ -386,15 +386,7 @@ fn info(a: InfoArgs) -> Result<()> {
         }
         // The twins the pipeline judges each pose against: rotations that
         // map most of the surface onto itself without being symmetries.
-        let body = &prepared.model.body;
-        let view = zerobp_pipeline::PreparedPart {
-            samples: &body.samples.points,
-            normals: &body.samples.normals,
-            diameter_m: body.diameter_m,
-            symmetries: &body.symmetries,
-            mesh: Some(&mesh),
-            descriptors: &body.descriptors,
-        };
+        let view = crate::parts::prepared_view(&prepared.model.body, Some(&mesh));
         let (twins, cached) = zerobp_pipeline::part::twins_of(&view, &zerobp_pipeline::PipelineParams::default().twins);
         let from = if cached {
             "cached in the artifact"
