@@ -15,7 +15,7 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 use zerobp_cad::store::ModelBody;
 use zerobp_core::frame::bin::BinPrior;
-use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::geometry::transform::{Rigid3, rotation_error, translation_error};
 use zerobp_core::grasp::{GraspHurdle, PickChoice, PickScene, PoseCandidate, choose_grasp};
 use zerobp_core::metrics::ObjectModel;
 use zerobp_pipeline::judge::{Judge, TrueScene, judge_pick};
@@ -211,9 +211,31 @@ pub fn run_cell(
                     let truth = match &result.detection {
                         Some(det) => {
                             match truth_pick(&capture.depth, det, &truths, part, settings, &base_from_camera) {
-                                Ok(_) => {
+                                Ok(c) => {
                                     run.nopicks_truth_pickable += 1;
-                                    "the true poses could pick".to_string()
+                                    let t = &truths[c.candidate];
+                                    let near = result
+                                        .candidates
+                                        .iter()
+                                        .map(|e| {
+                                            (
+                                                rotation_error(&e.camera_from_model, t),
+                                                translation_error(&e.camera_from_model, t),
+                                                e.score,
+                                            )
+                                        })
+                                        .min_by(|a, b| (a.1 + a.0 * 0.01).total_cmp(&(b.1 + b.0 * 0.01)));
+                                    format!(
+                                        "the true poses could pick (instance {}, grasp {} tilted {:.0}°; nearest pose {})",
+                                        c.candidate,
+                                        c.grasp_name,
+                                        c.tilt_rad.to_degrees(),
+                                        near.map_or("none".to_string(), |(r, d, s)| format!(
+                                            "{:.0}° {:.1} mm off, score {s:.2}",
+                                            r.to_degrees(),
+                                            d * 1e3
+                                        ))
+                                    )
                                 }
                                 Err(h) => {
                                     count(&mut run.nopicks_truth_hurdles, format!("{h:?}"));
@@ -242,11 +264,26 @@ pub fn run_cell(
                             base_from_camera: &base_from_camera,
                         },
                     );
+                    let near = truths
+                        .iter()
+                        .map(|t| {
+                            (rotation_error(&cand.camera_from_model, t), translation_error(&cand.camera_from_model, t))
+                        })
+                        .min_by(|a, b| (a.1 + a.0 * 0.01).total_cmp(&(b.1 + b.0 * 0.01)))
+                        .unwrap_or_default();
+                    let detail = format!(
+                        "score {:.2}, {} tilted {:.0}°, nearest true pose {:.0}° {:.1} mm off",
+                        cand.score,
+                        c.grasp_name,
+                        c.tilt_rad.to_degrees(),
+                        near.0.to_degrees(),
+                        near.1 * 1e3
+                    );
                     match (v.is_good(), v.target) {
                         (true, Some((k, _))) => {
                             live.pick(ids[k]);
                             run.good_picks += 1;
-                            (true, "good pick".to_string())
+                            (true, format!("good pick ({detail})"))
                         }
                         _ => {
                             let why = match (v.target, v.in_contact, v.rejected) {
@@ -260,7 +297,7 @@ pub fn run_cell(
                             };
                             count(&mut run.wrong, why.clone());
                             run.wrong_picks += 1;
-                            (false, format!("WRONG pick ({why})"))
+                            (false, format!("WRONG pick ({why}; {detail})"))
                         }
                     }
                 }
