@@ -1070,6 +1070,7 @@ pub fn choose_grasp(
     let scene_tree = KdTree3::new(&scene_points);
     let mut considered = 0;
     let mut feasible: Vec<Feasible> = Vec::new();
+    let camera_from_base = scene.base_from_camera.inverse().rotation;
 
     for (ci, cand) in candidates.iter().enumerate() {
         let Some(model) = models.get(&cand.model_id) else {
@@ -1087,7 +1088,15 @@ pub fn choose_grasp(
         let part_height_m = (bin_from_camera * cand.camera_from_model * model.centroid_in_model).z;
         for (gi, g) in grasps {
             considered += 1;
-            let camera_from_gripper = cand.camera_from_model * g.model_from_grasp;
+            // The frame checked is the frame sent: turned about the
+            // approach axis for the least wrist twist first (the gripper's
+            // volumes are tested at sampled points, so a turn can move a
+            // grazing contact across the margin).
+            let camera_from_gripper = canonical_roll(
+                &(cand.camera_from_model * g.model_from_grasp),
+                &camera_from_base,
+                gripper.roll_symmetry(),
+            );
             let obstacles = Obstacles { points: &scene_points, tree: &scene_tree, own: &own };
             match check_pose(&camera_from_gripper, g.opening_m, gripper, approach, &obstacles, scene, params) {
                 Err(r) => rejections.count(r),
@@ -1133,8 +1142,7 @@ pub fn choose_grasp(
     };
     let cand = &candidates[best.candidate];
     let model = &models[&cand.model_id];
-    let camera_from_gripper =
-        canonical_roll(&best.camera_from_gripper, &scene.base_from_camera.inverse().rotation, gripper.roll_symmetry());
+    let camera_from_gripper = best.camera_from_gripper;
     Ok(PickChoice {
         base_from_gripper: scene.base_from_camera * camera_from_gripper,
         camera_from_gripper,
