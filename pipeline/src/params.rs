@@ -96,6 +96,11 @@ pub struct SecondPass {
     pub failed_score: f64,
     /// The largest pieces of such a split that are registered.
     pub pieces_per_split: usize,
+    /// A failed segment that does not split at its boundaries gives one
+    /// piece instead: its pixels within this fraction of the diameter of
+    /// its top ([`crate::passes::top_crop`]; 0 = none). Chosen on the dev
+    /// suite among 0.3–0.7 (BENCHMARKS.md, session 14).
+    pub top_crop_frac: f64,
 }
 
 impl Default for SecondPass {
@@ -110,6 +115,7 @@ impl Default for SecondPass {
             remainder_min_pixels: 150,
             failed_score: 0.15,
             pieces_per_split: 2,
+            top_crop_frac: 0.4,
         }
     }
 }

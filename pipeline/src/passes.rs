@@ -326,8 +326,8 @@ pub(crate) fn remainders_of(
 }
 
 /// A segment no pose explains, split where its boundaries are mostly
-/// concave: its `pieces_per_split` largest pieces, or none when it does
-/// not split.
+/// concave: its `pieces_per_split` largest pieces; when it does not split
+/// there, its [`top_crop`] (none when that is off or keeps nearly all).
 pub(crate) fn split_pieces(
     df: &DepthFrame,
     seg: &Segment,
@@ -346,9 +346,45 @@ pub(crate) fn split_pieces(
     };
     let pieces = split_by_boundaries(df, &seg.pixels, &seg_params);
     if pieces.len() < 2 {
-        return Vec::new();
+        return top_crop(df, &seg.pixels, model.diameter_m, params.second_pass.top_crop_frac, seg_params.min_pixels)
+            .into_iter()
+            .collect();
     }
     pieces.into_iter().take(params.second_pass.pieces_per_split).map(|p| p.pixels).collect()
+}
+
+/// The pixels of a segment within `frac` of the part's diameter (in 3D) of
+/// its top — the mean of its nearest 5 % to the camera —, connected to
+/// it: where parts lie on each other without a boundary between them, the
+/// part on top holds the top, and a registration of the crop sees mostly
+/// that part. `None` when `frac` is 0, the crop is smaller than
+/// `min_pixels`, or it keeps nearly the whole segment (nothing to gain).
+pub(crate) fn top_crop(
+    df: &DepthFrame,
+    pixels: &[u32],
+    diameter_m: f64,
+    frac: f64,
+    min_pixels: usize,
+) -> Option<Vec<u32>> {
+    if frac <= 0.0 {
+        return None;
+    }
+    let mut pts: Vec<(u32, Vector3<f64>)> =
+        pixels.iter().filter_map(|&i| df.point_at(i as usize).map(|p| (i, p.coords))).collect();
+    if pts.len() < min_pixels.max(1) {
+        return None;
+    }
+    pts.sort_by(|a, b| a.1.norm().total_cmp(&b.1.norm()));
+    let n_top = (pts.len() / 20).max(1);
+    let top = pts[..n_top].iter().fold(Vector3::zeros(), |s, p| s + p.1) / n_top as f64;
+    let r = frac * diameter_m;
+    let near: Vec<u32> = {
+        let mut v: Vec<u32> = pts.iter().filter(|p| (p.1 - top).norm() <= r).map(|p| p.0).collect();
+        v.sort_unstable();
+        v
+    };
+    let crop = components(&near, df.width()).into_iter().next()?;
+    (crop.len() >= min_pixels && (crop.len() as f64) < 0.85 * pixels.len() as f64).then_some(crop)
 }
 
 /// Whether `a` and `b` place one instance of `model` (the duplicate test
@@ -674,6 +710,27 @@ mod tests {
         let (df, segs, model, ..) = two_brackets_one_cut();
         let r = register_segments(&df, &segs, &model, &PipelineParams::default(), &|| true);
         assert_eq!((r.registrations, r.candidates.len()), (0, 0));
+    }
+
+    #[test]
+    fn the_top_crop_of_two_stacked_plates_holds_the_upper_one() {
+        // Two 60 × 40 × 4 mm plates, the upper one lying across the lower
+        // one's end, seen as one segment (no boundary between them).
+        let plate = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.002), Point3::new(0.03, 0.02, 0.002));
+        let lower = Rigid3::new(Vector3::new(-0.02, 0.0, 0.40), Vector3::new(0.0, 0.0, 0.0));
+        let upper = Rigid3::new(Vector3::new(0.02, 0.005, 0.394), Vector3::new(0.0, 0.15, 0.3));
+        let (df, owner) = render(&[(&plate, lower), (&plate, upper)]);
+        let all: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] > 0).map(|i| i as u32).collect();
+        let d = plate.diameter();
+        let crop = top_crop(&df, &all, d, 0.6, 50).expect("a crop");
+        let on_upper = crop.iter().filter(|&&i| owner[i as usize] == 2).count();
+        let upper_px = owner.iter().filter(|&&o| o == 2).count();
+        assert!(on_upper as f64 >= 0.7 * crop.len() as f64, "mostly the upper plate: {on_upper} of {}", crop.len());
+        assert!(on_upper as f64 >= 0.6 * upper_px as f64, "most of the upper plate: {on_upper} of {upper_px}");
+        assert!(crop.len() < all.len(), "a crop, not the segment");
+        // Off, or a crop that keeps nearly everything: none.
+        assert_eq!(top_crop(&df, &all, d, 0.0, 50), None);
+        assert_eq!(top_crop(&df, &all, d, 5.0, 50), None);
     }
 
     #[test]
