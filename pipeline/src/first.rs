@@ -36,7 +36,7 @@ use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{
     Candidate, explained, kept, par_map, pixel_points, register_unsearched, remainders_of, rescue, same_instance,
-    split_pieces,
+    split_pieces, twin_ambiguity,
 };
 use crate::recall::Recalled;
 
@@ -182,6 +182,9 @@ pub struct FirstResult {
     pub found_after: Option<usize>,
     /// Poses not picked because they place the instance of a missed pick.
     pub repeats_of_misses: usize,
+    /// Poses not picked because a twin agrees nearly as well
+    /// ([`crate::params::Twins::pick_margin`]).
+    pub ambiguous: usize,
 }
 
 /// The best pick so far and what the grasp checks saw.
@@ -198,6 +201,8 @@ struct Tried {
     missed: Vec<Rigid3>,
     /// …and these were not.
     repeats: usize,
+    /// Feasible picks refused because the pose's twin agrees nearly as well.
+    ambiguous: usize,
 }
 
 impl Tried {
@@ -207,10 +212,15 @@ impl Tried {
     }
 
     /// Grasp-checks `poses[k]` for `ks` (those scoring at least the pick
-    /// threshold) and keeps the better pick.
+    /// threshold) and keeps the better pick. A pick whose pose a twin fits
+    /// nearly as well (judged on `pixels[k]`) is refused and the next best
+    /// taken.
+    #[allow(clippy::too_many_arguments)]
     fn check(
         &mut self,
+        df: &DepthFrame,
         poses: &[(Rigid3, f64)],
+        pixels: &[Vec<u32>],
         ks: impl Iterator<Item = usize>,
         part: &PickablePart,
         scene: &PickScene<'_>,
@@ -218,29 +228,41 @@ impl Tried {
     ) {
         let ks: Vec<usize> = ks.filter(|&k| poses[k].1 >= pick.min_score).collect();
         let before = ks.len();
-        let ks: Vec<usize> = ks.into_iter().filter(|&k| !self.repeats_a_miss(&poses[k].0, part, params)).collect();
+        let mut ks: Vec<usize> = ks.into_iter().filter(|&k| !self.repeats_a_miss(&poses[k].0, part, params)).collect();
         self.repeats += before - ks.len();
-        let new: Vec<PoseCandidate> = ks
-            .iter()
-            .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
-            .collect();
-        if new.is_empty() {
+        let margin = params.twins.pick_margin;
+        let mut first = true;
+        while !ks.is_empty() {
+            let new: Vec<PoseCandidate> = ks
+                .iter()
+                .map(|&k| PoseCandidate { model_id: 0, camera_from_model: poses[k].0, score: poses[k].1 })
+                .collect();
+            let choice = choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params);
+            // The grasp checks of the candidates left are those counted.
+            if first {
+                self.checked += new.len();
+                let (considered, rejections) = match &choice {
+                    Ok(c) => (c.considered, c.rejections),
+                    Err(np) => (np.considered, np.rejections),
+                };
+                self.considered += considered;
+                self.rejections += rejections;
+                first = false;
+            }
+            let Ok(c) = choice else { return };
+            let k = ks[c.candidate];
+            if self.best.as_ref().is_some_and(|b| c.rank <= b.0.rank) {
+                return;
+            }
+            if margin > 0.0
+                && twin_ambiguity(df, &pixel_points(df, &pixels[k]), &part.part, &poses[k].0, params) >= 1.0 - margin
+            {
+                self.ambiguous += 1;
+                ks.remove(c.candidate);
+                continue;
+            }
+            self.best = Some((c, k));
             return;
-        }
-        self.checked += new.len();
-        match choose_grasp(&new, &part.pick, &part.gripper, scene, &pick.params) {
-            Ok(c) => {
-                self.considered += c.considered;
-                self.rejections += c.rejections;
-                if self.best.as_ref().is_none_or(|b| c.rank > b.0.rank) {
-                    let k = ks[c.candidate];
-                    self.best = Some((c, k));
-                }
-            }
-            Err(np) => {
-                self.considered += np.considered;
-                self.rejections += np.rejections;
-            }
         }
     }
 }
@@ -295,7 +317,7 @@ pub fn pick_first(
             found_at.push(0);
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter(), part, scene, (pick, params));
+        tried.check(df, &poses, &sources, keep.into_iter(), part, scene, (pick, params));
     }
     let deferred_at_start = deferred.len();
     let (mut registrations, mut fragments) = (0usize, 0usize);
@@ -383,7 +405,7 @@ pub fn pick_first(
             found_at.push(registrations);
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
+        tried.check(df, &poses, &sources, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
     }
     let mut searched = 0;
     if tried.best.is_none() && !to_search.is_empty() && !should_stop() {
@@ -402,14 +424,14 @@ pub fn pick_first(
             }
         }
         let keep = kept(&poses, model, params);
-        tried.check(&poses, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
+        tried.check(df, &poses, &sources, keep.into_iter().filter(|&k| k >= start), part, scene, (pick, params));
     }
     let mut keep = kept(&poses, model, params);
     keep.sort_by(|&a, &b| poses[b].1.total_cmp(&poses[a].1));
     let mut candidates: Vec<Candidate> =
         keep.iter().map(|&k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
     let mut pixels: Vec<Vec<u32>> = keep.iter().map(|&k| std::mem::take(&mut sources[k])).collect();
-    let Tried { best, rejections, considered, checked, repeats, .. } = tried;
+    let Tried { best, rejections, considered, checked, repeats, ambiguous, .. } = tried;
     let found_after = best.as_ref().map(|(_, k)| found_at[*k]);
     let choice = match best {
         Some((mut c, k)) => {
@@ -432,7 +454,13 @@ pub fn pick_first(
             Ok(c)
         }
         None => Err(GraspNoPick {
-            reason: if checked == 0 { GraspHurdle::NoCandidates } else { dominant_reason(&rejections) },
+            // A feasible pick refused as ambiguous: the pose, not the
+            // grasp, stood in the way.
+            reason: if checked == 0 || ambiguous > 0 {
+                GraspHurdle::NoCandidates
+            } else {
+                dominant_reason(&rejections)
+            },
             considered,
             rejections,
         }),
@@ -448,6 +476,7 @@ pub fn pick_first(
         searched,
         found_after,
         repeats,
+        ambiguous,
         "pick-first cycle"
     );
     FirstResult {
@@ -464,6 +493,7 @@ pub fn pick_first(
         searched,
         found_after,
         repeats_of_misses: repeats,
+        ambiguous,
     }
 }
 
@@ -823,6 +853,36 @@ mod tests {
         let r = run(&p, &PipelineParams::default());
         assert_eq!((r.registrations, r.searched), (2, 0), "{}", brief(&r));
         assert!(same(&picked_pose(&r), &p.truths[1]), "{}", brief(&r));
+    }
+
+    #[test]
+    fn a_pose_a_distinct_twin_fits_as_well_is_not_sent() {
+        // Plates taken as asymmetric, with their half turn about the normal
+        // as a twin: it fits the depth exactly as well and places every
+        // corner elsewhere, so the view cannot tell the two apart.
+        let mut p = pile(0.05);
+        p.part.part.symmetries = Default::default();
+        p.part.part.near_symmetries = vec![Rigid3::rotation(Vector3::new(0.0, 0.0, std::f64::consts::PI))];
+        let (pose, twin) = (p.truths[0], p.truths[0] * p.part.part.near_symmetries[0]);
+        let d = p.part.part.diameter_m;
+        assert!(crate::passes::pose_distance(&p.part.part, &pose, &twin) > 0.3 * d);
+        assert!(crate::passes::pose_distance(&p.part.part, &pose, &pose) < 1e-9);
+        let mut params = PipelineParams::default();
+        params.twins.pick_margin = 0.0;
+        let sent = run(&p, &params);
+        assert!(sent.choice.is_ok() && sent.ambiguous == 0, "without the margin it is sent: {}", brief(&sent));
+        params.twins.pick_margin = PipelineParams::default().twins.pick_margin;
+        assert!(params.twins.pick_margin > 0.0);
+        let r = run(&p, &params);
+        assert!(r.choice.is_err(), "{}", brief(&r));
+        assert_eq!(r.ambiguous, r.checked, "every plate refused: {}", brief(&r));
+        assert_eq!(r.choice.as_ref().err().map(|e| e.reason), Some(GraspHurdle::NoCandidates));
+        // Taken as exactly symmetric (as a plate is), the half turn places
+        // it where the pose does: no rival, the pick is sent.
+        p.part.part.symmetries.discrete = vec![p.part.part.near_symmetries[0]];
+        assert!(crate::passes::pose_distance(&p.part.part, &pose, &twin) < 0.01 * d);
+        let r = run(&p, &params);
+        assert!(r.choice.is_ok() && r.ambiguous == 0, "{}", brief(&r));
     }
 
     #[test]

@@ -149,6 +149,18 @@ pub struct Twins {
     pub icp_voxel_frac: f64,
     /// …with correspondences up to this fraction of the diameter.
     pub icp_correspondence_frac: f64,
+    /// A cycle does not send a pose whose best distinct twin, judged on
+    /// the same pixels, agrees within this share of the pose's agreement
+    /// (0 = send it): the view cannot tell the two rotations apart, and a
+    /// part placed turned is a wrong pick. The next best pick is taken.
+    /// 0.05 was chosen over 0.1 on the closed-loop cell's seeds 1 and 2
+    /// (BENCHMARKS.md, session 14). Only the pick-first cycle (the
+    /// default) applies it; `estimate` lists every pose.
+    pub pick_margin: f64,
+    /// …counting only twins that place the part at least this fraction of
+    /// the diameter from the pose ([`crate::passes::pose_distance`]; the
+    /// closed-loop judge's tolerance).
+    pub pick_distinct_frac: f64,
 }
 
 impl Default for Twins {
@@ -167,6 +179,8 @@ impl Default for Twins {
             judge_probe_points: 3000,
             icp_voxel_frac: 0.045,
             icp_correspondence_frac: 0.05,
+            pick_margin: 0.05,
+            pick_distinct_frac: 0.1,
         }
     }
 }

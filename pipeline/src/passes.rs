@@ -57,8 +57,73 @@ pub fn resolve_near_symmetry(
     pose: Rigid3,
     params: &PipelineParams,
 ) -> Rigid3 {
+    let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
+    let mut best = judged[0];
+    for &(twin, sc) in &judged[1..] {
+        if sc > best.1 {
+            best = (twin, sc);
+        }
+    }
+    best.0
+}
+
+/// How close the best distinct twin of `pose` comes to it on this frame:
+/// its judged agreement over the pose's (0 without twins; 1 or more when
+/// a twin agrees as well or better). A pose whose twin agrees nearly as
+/// well is a coin toss between two rotations the view cannot tell apart.
+pub fn twin_ambiguity(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    params: &PipelineParams,
+) -> f64 {
+    let Some(judged) = judge_twins(df, points, model, pose, params) else { return 0.0 };
+    let own = judged[0].1;
+    // A twin that places the part within the pick's tolerance of the pose
+    // (an exactly symmetric part's flip that maps it onto itself) is the
+    // same answer: no rival.
+    let distinct = params.twins.pick_distinct_frac * model.diameter_m;
+    let rival =
+        judged[1..].iter().filter(|t| pose_distance(model, pose, &t.0) >= distinct).map(|t| t.1).fold(0.0, f64::max);
+    if own > 0.0 {
+        rival / own
+    } else if rival > 0.0 {
+        f64::INFINITY
+    } else {
+        0.0
+    }
+}
+
+/// How far apart `a` and `b` place the part, as the pick's judge measures
+/// it: the mean distance of its surface samples under the two (ADD), or,
+/// for a part with any exact symmetry, of each sample under `b` to the
+/// nearest under `a` (ADD-S).
+pub fn pose_distance(model: &PartModel, a: &Rigid3, b: &Rigid3) -> f64 {
+    let stride = (model.points.len() / 400).max(1);
+    let samples: Vec<&Point3<f64>> = model.points.iter().step_by(stride).collect();
+    let n = samples.len().max(1) as f64;
+    if model.symmetries.is_asymmetric() {
+        samples.iter().map(|p| (a * **p - b * **p).norm()).sum::<f64>() / n
+    } else {
+        let a_from_b = a.inverse() * b;
+        samples.iter().map(|p| model.tree.nearest(&(a_from_b * **p)).map_or(0.0, |q| q.distance)).sum::<f64>() / n
+    }
+}
+
+/// `pose` and its near-symmetric twins, each settled by ICP on `points`,
+/// with their agreement with the frame at the dense samples' resolution;
+/// `pose` first, then the twins that did not settle back onto it. `None`
+/// without twins (or without points to judge on).
+fn judge_twins(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    params: &PipelineParams,
+) -> Option<Vec<(Rigid3, f64)>> {
     if model.near_symmetries.is_empty() {
-        return pose;
+        return None;
     }
     let tw = &params.twins;
     let fine = tw.judge_tol_m(model.diameter_m);
@@ -75,17 +140,15 @@ pub fn resolve_near_symmetry(
         let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
         v.score * on_model
     };
-    let Ok(target) = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree) else { return pose };
+    let target = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree).ok()?;
     // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
     // against 0.484 AR on the dev suite) at 45 % of the ICP time.
-    let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(points, tw.icp_voxel_frac * model.diameter_m) else {
-        return pose;
-    };
+    let vs = zerobp_core::geometry::cloud::voxel_subsample(points, tw.icp_voxel_frac * model.diameter_m).ok()?;
     let icp = IcpParams {
         max_correspondence_m: tw.icp_correspondence_frac * model.diameter_m,
         ..IcpParams::for_diameter(model.diameter_m)
     };
-    let mut best = (pose, score(&pose));
+    let mut judged = vec![(*pose, score(pose))];
     for s in &model.near_symmetries {
         let twin = pose * s;
         let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
@@ -93,15 +156,12 @@ pub fn resolve_near_symmetry(
             .unwrap_or(twin);
         // A twin that settled back onto the pose is the same answer, less
         // exactly: it does not replace it.
-        if same_instance(&twin, &pose, model, params) {
+        if same_instance(&twin, pose, model, params) {
             continue;
         }
-        let sc = score(&twin);
-        if sc > best.1 {
-            best = (twin, sc);
-        }
+        judged.push((twin, score(&twin)));
     }
-    best.0
+    Some(judged)
 }
 
 /// Registers `pixels` of `df` to `model` and verifies the pose against the

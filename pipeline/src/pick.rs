@@ -129,6 +129,9 @@ pub struct FramePick {
     /// Pick-first: poses not picked because they place the instance of a
     /// pick the robot missed (its part still lay there at this capture).
     pub repeats_of_misses: usize,
+    /// Feasible picks refused because a twin of their pose agrees nearly
+    /// as well ([`crate::params::Twins::pick_margin`]).
+    pub ambiguous: usize,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
     /// Poses of the last cycle re-verified on this frame and offered.
@@ -192,6 +195,7 @@ pub fn pick_in_frame(
         searched: 0,
         found_after: None,
         repeats_of_misses: 0,
+        ambiguous: 0,
         outcome: Err(NoPick { reason, hurdle: None, text }),
         reused: 0,
         recall: None,
@@ -207,7 +211,8 @@ pub fn pick_in_frame(
     }
     let scene_points = obstacle_points(df, &det);
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
-    let (mut reused, mut recall, mut searched, mut found_after, mut repeats_of_misses) = (0, None, 0, None, 0);
+    let (mut reused, mut recall, mut searched, mut found_after, mut repeats_of_misses, mut ambiguous) =
+        (0, None, 0, None, 0, 0);
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
         let recalled = match frame.last {
             Some(last) if params.reuse.enabled => {
@@ -222,6 +227,7 @@ pub fn pick_in_frame(
         searched = r.searched;
         found_after = r.found_after;
         repeats_of_misses = r.repeats_of_misses;
+        ambiguous = r.ambiguous;
         if params.reuse.enabled {
             let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
             // Only poses that could be picked are worth re-verifying.
@@ -272,7 +278,13 @@ pub fn pick_in_frame(
         Err(np) if np.reason == GraspHurdle::NoCandidates => Err(NoPick {
             reason: NoPickReason::NoPose,
             hurdle: None,
-            text: if repeats_of_misses > 0 {
+            text: if ambiguous > 0 {
+                format!(
+                    "no pose to send among {} regions ({registrations} registrations, {found} poses kept): the \
+                     {ambiguous} that verify with a grasp could be turned onto a twin that fits nearly as well",
+                    segs.len()
+                )
+            } else if repeats_of_misses > 0 {
                 format!(
                     "no pose to send among {} regions ({registrations} registrations, {found} poses kept): the \
                      {repeats_of_misses} that verify place parts the robot missed last time and that still lie there",
@@ -298,6 +310,7 @@ pub fn pick_in_frame(
         searched,
         found_after,
         repeats_of_misses,
+        ambiguous,
         outcome,
         reused,
         recall,

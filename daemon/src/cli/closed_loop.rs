@@ -312,7 +312,7 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} repeats of a missed pick not sent, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} repeats of a missed pick not sent, {} ambiguous not sent, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
@@ -322,6 +322,7 @@ pub fn run_cell(
                 result.reused,
                 result.searched,
                 result.repeats_of_misses,
+                result.ambiguous,
                 result.segments,
                 if result.stopped_on_bound { " (pick-first bound)" } else { "" },
                 capture_ms.last().copied().unwrap_or(0.0)
