@@ -84,9 +84,10 @@ pub fn adds(model_points: &[Point3<f64>], est: &Rigid3, gt: &Rigid3) -> f64 {
 
 /// ADD-S with a tree over the model points (model frame): the nearest
 /// `est`-transformed point to `gt * p` is the nearest model point to
-/// `est⁻¹ · gt · p`, so one tree serves every pose pair. `None` once the mean
-/// is certain to reach `below`.
-fn adds_with_tree(tree: &KdTree3, points: &[Point3<f64>], est: &Rigid3, gt: &Rigid3, below: f64) -> Option<f64> {
+/// `est⁻¹ · gt · p`, so one tree serves every pose pair (`points`, the
+/// queries, may be a sample of the tree's). `None` once the mean is certain
+/// to reach `below`.
+pub fn adds_with_tree(tree: &KdTree3, points: &[Point3<f64>], est: &Rigid3, gt: &Rigid3, below: f64) -> Option<f64> {
     let est_from_gt = est.inverse() * gt;
     let budget = below * points.len() as f64;
     let mut sum = 0.0;

@@ -18,6 +18,7 @@ use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_f
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
+use zerobp_core::metrics;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
 use zerobp_core::registration::pac::{IcpStarts, RefineModel, refine_hypotheses};
 
@@ -101,13 +102,11 @@ pub fn twin_ambiguity(
 /// nearest under `a` (ADD-S).
 pub fn pose_distance(model: &PartModel, a: &Rigid3, b: &Rigid3) -> f64 {
     let stride = (model.points.len() / 400).max(1);
-    let samples: Vec<&Point3<f64>> = model.points.iter().step_by(stride).collect();
-    let n = samples.len().max(1) as f64;
+    let samples: Vec<Point3<f64>> = model.points.iter().step_by(stride).copied().collect();
     if model.symmetries.is_asymmetric() {
-        samples.iter().map(|p| (a * **p - b * **p).norm()).sum::<f64>() / n
+        metrics::add(&samples, a, b)
     } else {
-        let a_from_b = a.inverse() * b;
-        samples.iter().map(|p| model.tree.nearest(&(a_from_b * **p)).map_or(0.0, |q| q.distance)).sum::<f64>() / n
+        metrics::adds_with_tree(&model.tree, &samples, a, b, f64::INFINITY).unwrap_or(f64::INFINITY)
     }
 }
 

@@ -214,17 +214,8 @@ pub fn run_cell(
                                 Ok(c) => {
                                     run.nopicks_truth_pickable += 1;
                                     let t = &truths[c.candidate];
-                                    let near = result
-                                        .candidates
-                                        .iter()
-                                        .map(|e| {
-                                            (
-                                                rotation_error(&e.camera_from_model, t),
-                                                translation_error(&e.camera_from_model, t),
-                                                e.score,
-                                            )
-                                        })
-                                        .min_by(|a, b| (a.1 + a.0 * 0.01).total_cmp(&(b.1 + b.0 * 0.01)));
+                                    let near = nearest(t, result.candidates.iter().map(|e| &e.camera_from_model))
+                                        .map(|(k, r, d)| (r, d, result.candidates[k].score));
                                     format!(
                                         "the true poses could pick (instance {}, grasp {} tilted {:.0}°; nearest pose {})",
                                         c.candidate,
@@ -264,13 +255,7 @@ pub fn run_cell(
                             base_from_camera: &base_from_camera,
                         },
                     );
-                    let near = truths
-                        .iter()
-                        .map(|t| {
-                            (rotation_error(&cand.camera_from_model, t), translation_error(&cand.camera_from_model, t))
-                        })
-                        .min_by(|a, b| (a.1 + a.0 * 0.01).total_cmp(&(b.1 + b.0 * 0.01)))
-                        .unwrap_or_default();
+                    let near = nearest(&cand.camera_from_model, truths.iter()).map_or((0.0, 0.0), |(_, r, d)| (r, d));
                     let detail = format!(
                         "score {:.2}, {} tilted {:.0}°, nearest true pose {:.0}° {:.1} mm off",
                         cand.score,
@@ -370,6 +355,16 @@ fn draw_trigger(
     let drawn: Vec<_> = result.candidates.iter().map(|c| (&part.part, c.camera_from_model, c.score)).collect();
     let picked = result.outcome.as_ref().ok().map(|c| c.candidate);
     save(crate::overlay::overlay(depth, &drawn, picked, Some(&det.roi)), "poses")
+}
+
+/// The pose of `poses` nearest to `pose` (by translation, a degree
+/// counting as 0.17 mm): its index, rotation error (rad) and translation
+/// error (m).
+fn nearest<'a>(pose: &Rigid3, poses: impl Iterator<Item = &'a Rigid3>) -> Option<(usize, f64, f64)> {
+    poses
+        .enumerate()
+        .map(|(k, p)| (k, rotation_error(p, pose), translation_error(p, pose)))
+        .min_by(|a, b| (a.2 + a.1 * 0.01).total_cmp(&(b.2 + b.1 * 0.01)))
 }
 
 /// The pick the true poses give on this frame: every instance offered at
