@@ -149,6 +149,11 @@ pub struct Twins {
     pub icp_voxel_frac: f64,
     /// …with correspondences up to this fraction of the diameter.
     pub icp_correspondence_frac: f64,
+    /// Rounds of the twin judge: a twin that wins has its own twins
+    /// judged, up to this many rounds in all (1 = the pose's twins only).
+    /// 3 was chosen on the dev suite (calibrated AR top-layer 0.615 at 1,
+    /// 0.633 at 2, 0.636 at 3; BENCHMARKS.md, session 15).
+    pub resolve_rounds: usize,
     /// A cycle does not send a pose whose best distinct twin, judged on
     /// the same pixels, agrees within this share of the pose's agreement
     /// (0 = send it): the view cannot tell the two rotations apart, and a
@@ -179,6 +184,7 @@ impl Default for Twins {
             judge_probe_points: 3000,
             icp_voxel_frac: 0.045,
             icp_correspondence_frac: 0.05,
+            resolve_rounds: 3,
             pick_margin: 0.05,
             pick_distinct_frac: 0.1,
         }

@@ -50,7 +50,11 @@ pub struct Registered {
 
 /// `pose` or one of its near-symmetric twins (each settled by ICP on
 /// `points`), whichever agrees best with the frame at the dense samples'
-/// resolution.
+/// resolution. When a twin wins, its own twins are judged in turn (up to
+/// `twins.resolve_rounds` rounds): the winner is a settled pose, and a
+/// turn of it may settle where no turn of the first pose did. The rounds
+/// stop at a pose none of whose twins agrees better, or when they run
+/// out; each round's winner agrees strictly better than the last.
 pub fn resolve_near_symmetry(
     df: &DepthFrame,
     points: &[Point3<f64>],
@@ -58,14 +62,21 @@ pub fn resolve_near_symmetry(
     pose: Rigid3,
     params: &PipelineParams,
 ) -> Rigid3 {
-    let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
-    let mut best = judged[0];
-    for &(twin, sc) in &judged[1..] {
-        if sc > best.1 {
-            best = (twin, sc);
+    let mut pose = pose;
+    for _ in 0..params.twins.resolve_rounds.max(1) {
+        let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
+        let mut best = judged[0];
+        for &(twin, sc) in &judged[1..] {
+            if sc > best.1 {
+                best = (twin, sc);
+            }
         }
+        if best.0 == pose {
+            break;
+        }
+        pose = best.0;
     }
-    best.0
+    pose
 }
 
 /// How close the best distinct twin of `pose` comes to it on this frame:
@@ -643,6 +654,36 @@ mod tests {
         // The right pose stays.
         let kept = resolve_near_symmetry(&df, &points, &model, truth, &params);
         assert!(close(&kept, &truth, 3.0, 2.0));
+    }
+
+    #[test]
+    fn the_resolved_pose_has_no_better_twin() {
+        // Starts a few degrees and millimetres off each twin and off the
+        // truth: the answer is a fixed point of the judge (none of its own
+        // twins agrees better) and the true pose.
+        let mesh = plate_with_boss();
+        let model = model_of(&mesh);
+        let truth = Rigid3::from_parts(
+            Translation3::new(0.01, -0.005, 0.4),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI + 0.3, -0.2, 0.4),
+        );
+        let (df, _) = render(&[(&mesh, truth)]);
+        let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        let params = PipelineParams::default();
+        assert!(params.twins.resolve_rounds > 1);
+        let nudge = Rigid3::from_parts(
+            Translation3::new(0.002, -0.001, 0.0),
+            UnitQuaternion::from_euler_angles(0.05, -0.04, 0.06),
+        );
+        let mut starts = vec![truth * nudge];
+        starts.extend(model.near_symmetries.iter().map(|s| truth * s * nudge));
+        for start in starts {
+            let resolved = resolve_near_symmetry(&df, &points, &model, start, &params);
+            let judged = judge_twins(&df, &points, &model, &resolved, &params).expect("twins");
+            let better = judged[1..].iter().filter(|t| t.1 > judged[0].1).count();
+            assert_eq!(better, 0, "a twin of the answer agrees better: {judged:?}");
+            assert!(close(&resolved, &truth, 3.0, 2.0), "from {start:?}: {resolved:?}");
+        }
     }
 
     /// A backend that always answers `pose`, with every point an inlier.
