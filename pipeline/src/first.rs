@@ -35,7 +35,7 @@ use zerobp_core::grasp::{
 use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{
-    Candidate, explained, kept, par_map, pixel_points, register_unsearched, remainders_of, rescue, same_instance,
+    Candidate, explained, kept, par_map, pixel_points, pose_distance, register_unsearched, remainders_of, rescue,
     split_pieces, twin_ambiguity,
 };
 use crate::recall::Recalled;
@@ -196,8 +196,8 @@ struct Tried {
     considered: usize,
     /// Poses grasp-checked.
     checked: usize,
-    /// Missed picks of earlier cycles ([`Recalled::missed`]): a pose of
-    /// the same instance is never picked…
+    /// Missed picks of earlier cycles ([`Recalled::missed`]): a pose that
+    /// places the part where one of these does is never picked…
     missed: Vec<Rigid3>,
     /// …and these were not.
     repeats: usize,
@@ -206,9 +206,15 @@ struct Tried {
 }
 
 impl Tried {
-    /// Whether `pose` places the instance of a missed pick.
+    /// Whether `pose` repeats a missed pick: it places the part within
+    /// `twins.pick_distinct_frac` of the diameter of a missed pose
+    /// ([`pose_distance`], the pick judge's measure). The missed part still
+    /// lies there, so the same answer would miss again; a pose of it that
+    /// far from every missed one is another answer (the missed pose may
+    /// have been a twin, or turned), and it is tried once in its turn.
     fn repeats_a_miss(&self, pose: &Rigid3, part: &PickablePart, params: &PipelineParams) -> bool {
-        self.missed.iter().any(|m| same_instance(pose, m, &part.part, params))
+        let within = params.twins.pick_distinct_frac * part.part.diameter_m;
+        self.missed.iter().any(|m| pose_distance(&part.part, pose, m) < within)
     }
 
     /// Grasp-checks `poses[k]` for `ks` (those scoring at least the pick
@@ -525,12 +531,12 @@ fn derived(
 mod tests {
     use std::collections::BTreeMap;
 
-    use nalgebra::Vector3;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
     use zerobp_core::geometry::mesh::TriMesh;
     use zerobp_core::grasp::{ApproachLimits, AutoGraspParams, PickModel};
 
     use super::*;
-    use crate::passes::register_segments;
+    use crate::passes::{register_segments, same_instance};
     use crate::pick::auto_suction;
     use crate::recall::{Recall, recheck};
     use crate::testkit::{Oracle, model_of, render};
@@ -735,6 +741,30 @@ mod tests {
     }
 
     #[test]
+    fn only_the_missed_answer_is_not_sent_again() {
+        // A missed pose is not sent again, nor one a few millimetres and
+        // degrees from it; a pose of the same part turned 27° in its plane
+        // (its surface more than 0.1 d elsewhere on average) is another
+        // answer.
+        // The plate taken as asymmetric: its poses measured by ADD.
+        let mut p = pile(0.05);
+        p.part.part.symmetries = Default::default();
+        let (model, d) = (&p.part.part, p.part.part.diameter_m);
+        let missed = p.truths[0];
+        let tried = Tried { missed: vec![missed], ..Tried::default() };
+        let params = PipelineParams::default();
+        let near = missed
+            * Rigid3::from_parts(Translation3::new(0.002, 0.0, 0.0), UnitQuaternion::from_euler_angles(0.0, 0.0, 0.05));
+        let turned = missed * Rigid3::rotation(Vector3::new(0.0, 0.0, 27f64.to_radians()));
+        assert!(pose_distance(model, &turned, &missed) > params.twins.pick_distinct_frac * d);
+        assert!(tried.repeats_a_miss(&missed, &p.part, &params));
+        assert!(tried.repeats_a_miss(&near, &p.part, &params));
+        assert!(!tried.repeats_a_miss(&turned, &p.part, &params));
+        // The duplicate test would call the turned pose the same instance.
+        assert!(same_instance(&turned, &missed, model, &params));
+    }
+
+    #[test]
     fn nothing_is_reused_from_another_camera() {
         let p1 = pile(0.0);
         let (_, m1) = cycle(&p1, None);
@@ -865,8 +895,8 @@ mod tests {
         p.part.part.near_symmetries = vec![Rigid3::rotation(Vector3::new(0.0, 0.0, std::f64::consts::PI))];
         let (pose, twin) = (p.truths[0], p.truths[0] * p.part.part.near_symmetries[0]);
         let d = p.part.part.diameter_m;
-        assert!(crate::passes::pose_distance(&p.part.part, &pose, &twin) > 0.3 * d);
-        assert!(crate::passes::pose_distance(&p.part.part, &pose, &pose) < 1e-9);
+        assert!(pose_distance(&p.part.part, &pose, &twin) > 0.3 * d);
+        assert!(pose_distance(&p.part.part, &pose, &pose) < 1e-9);
         let mut params = PipelineParams::default();
         params.twins.pick_margin = 0.0;
         let sent = run(&p, &params);
@@ -880,7 +910,7 @@ mod tests {
         // Taken as exactly symmetric (as a plate is), the half turn places
         // it where the pose does: no rival, the pick is sent.
         p.part.part.symmetries.discrete = vec![p.part.part.near_symmetries[0]];
-        assert!(crate::passes::pose_distance(&p.part.part, &pose, &twin) < 0.01 * d);
+        assert!(pose_distance(&p.part.part, &pose, &twin) < 0.01 * d);
         let r = run(&p, &params);
         assert!(r.choice.is_ok() && r.ambiguous == 0, "{}", brief(&r));
     }

@@ -634,18 +634,25 @@ mod tests {
             && (a.translation.vector - b.translation.vector).norm() * 1000.0 < mm
     }
 
-    #[test]
-    fn a_flipped_twin_is_turned_back() {
+    /// The plate with a boss alone in view, boss side towards the camera
+    /// (model +z against the optical axis): its model, true pose, frame
+    /// and measured points.
+    fn plate_in_view() -> (PartModel, Rigid3, DepthFrame, Vec<Point3<f64>>) {
         let mesh = plate_with_boss();
         let model = model_of(&mesh);
-        assert!(!model.near_symmetries.is_empty(), "the half turns of the plate are near-symmetries");
         let truth = Rigid3::from_parts(
             Translation3::new(0.01, -0.005, 0.4),
-            // Boss side towards the camera (model +z against the optical axis).
             UnitQuaternion::from_euler_angles(std::f64::consts::PI + 0.3, -0.2, 0.4),
         );
         let (df, _) = render(&[(&mesh, truth)]);
         let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        (model, truth, df, points)
+    }
+
+    #[test]
+    fn a_flipped_twin_is_turned_back() {
+        let (model, truth, df, points) = plate_in_view();
+        assert!(!model.near_symmetries.is_empty(), "the half turns of the plate are near-symmetries");
         let params = PipelineParams::default();
         for twin in &model.near_symmetries {
             let resolved = resolve_near_symmetry(&df, &points, &model, truth * twin, &params);
@@ -661,14 +668,7 @@ mod tests {
         // Starts a few degrees and millimetres off each twin and off the
         // truth: the answer is a fixed point of the judge (none of its own
         // twins agrees better) and the true pose.
-        let mesh = plate_with_boss();
-        let model = model_of(&mesh);
-        let truth = Rigid3::from_parts(
-            Translation3::new(0.01, -0.005, 0.4),
-            UnitQuaternion::from_euler_angles(std::f64::consts::PI + 0.3, -0.2, 0.4),
-        );
-        let (df, _) = render(&[(&mesh, truth)]);
-        let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        let (model, truth, df, points) = plate_in_view();
         let params = PipelineParams::default();
         assert!(params.twins.resolve_rounds > 1);
         let nudge = Rigid3::from_parts(

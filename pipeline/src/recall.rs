@@ -16,10 +16,12 @@
 //! was made on is never offered again: if its pixels kept their depth, the
 //! part is still there and the robot missed it — the pose was wrong or its
 //! grasp does not hold — so it becomes a **missed** pose
-//! ([`Recalled::missed`]), and no pose of that instance (within the
-//! duplicate distance) is sent again while its pixels keep their depth,
-//! however it is found. A miss that changed the pile changes the pixels and
-//! clears the memory.
+//! ([`Recalled::missed`]), and no pose that places the part within the
+//! pick judge's tolerance of it (0.1 d, `twins.pick_distinct_frac`) is sent
+//! again while its pixels keep their depth, however it is found; a pose of
+//! the same part farther from every missed one is another answer (the miss
+//! may have been a twin) and is tried once in its turn. A miss that changed
+//! the pile changes the pixels and clears the memory.
 //!
 //! Segments whose pixels did not change and that no recalled pose explains
 //! gave no pose last time on the same depth: the pick-first cycle registers
@@ -129,7 +131,7 @@ pub struct Recalled {
     /// Per segment of the new frame: its pixels kept their depth.
     pub unchanged: Vec<bool>,
     /// Poses sent by an earlier cycle whose pixels still keep their depth:
-    /// the robot missed them, and no pose of that instance is sent again.
+    /// the robot missed them, and no pose within 0.1 d of one is sent again.
     pub missed: Vec<(Rigid3, Vec<u32>)>,
 }
 
