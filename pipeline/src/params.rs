@@ -150,9 +150,13 @@ pub struct Twins {
     /// …with correspondences up to this fraction of the diameter.
     pub icp_correspondence_frac: f64,
     /// Rounds of the twin judge: a twin that wins has its own twins
-    /// judged, up to this many rounds in all (1 = the pose's twins only).
-    /// 3 was chosen on the dev suite (calibrated AR top-layer 0.615 at 1,
-    /// 0.633 at 2, 0.636 at 3; BENCHMARKS.md, session 15).
+    /// judged, up to this many rounds in all (1 = the pose's twins only,
+    /// the default). 3 rounds gain on the dev suite (calibrated AR
+    /// top-layer 0.615 → 0.636) but not on the validation suite (detected
+    /// +0.009, calibrated −0.002, the top estimate wrong in one or two more
+    /// images), give the closed-loop cell more wrong picks than good ones
+    /// are worth (fresh seeds 5–6: 1 more good, 2 more wrong) and cost
+    /// 1.15× the CPU; not adopted (BENCHMARKS.md, session 15).
     pub resolve_rounds: usize,
     /// A cycle does not send a pose whose best distinct twin, judged on
     /// the same pixels, agrees within this share of the pose's agreement
@@ -184,7 +188,7 @@ impl Default for Twins {
             judge_probe_points: 3000,
             icp_voxel_frac: 0.045,
             icp_correspondence_frac: 0.05,
-            resolve_rounds: 3,
+            resolve_rounds: 1,
             pick_margin: 0.05,
             pick_distinct_frac: 0.1,
         }

@@ -669,8 +669,8 @@ mod tests {
         // truth: the answer is a fixed point of the judge (none of its own
         // twins agrees better) and the true pose.
         let (model, truth, df, points) = plate_in_view();
-        let params = PipelineParams::default();
-        assert!(params.twins.resolve_rounds > 1);
+        let mut params = PipelineParams::default();
+        params.twins.resolve_rounds = 3;
         let nudge = Rigid3::from_parts(
             Translation3::new(0.002, -0.001, 0.0),
             UnitQuaternion::from_euler_angles(0.05, -0.04, 0.06),
