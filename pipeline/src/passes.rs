@@ -65,16 +65,18 @@ pub fn resolve_near_symmetry(
     let mut pose = pose;
     for _ in 0..params.twins.resolve_rounds.max(1) {
         let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
-        let mut best = judged[0];
-        for &(twin, sc) in &judged[1..] {
-            if sc > best.1 {
-                best = (twin, sc);
+        // The first of the best: a twin replaces the pose only by agreeing
+        // strictly better.
+        let mut best = 0;
+        for (k, t) in judged.iter().enumerate().skip(1) {
+            if t.1 > judged[best].1 {
+                best = k;
             }
         }
-        if best.0 == pose {
+        if best == 0 {
             break;
         }
-        pose = best.0;
+        pose = judged[best].0;
     }
     pose
 }
