@@ -6,7 +6,7 @@ use std::time::Instant;
 use nalgebra::{Point3, Vector3};
 use thiserror::Error;
 use zerobp_core::geometry::cloud::{normals_pca, voxel_subsample};
-use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::spatial::{KdTree3, RadiusGrid};
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::registration::pac::DescriptorBlock;
 use zerobp_core::registration::pac::{
@@ -132,6 +132,9 @@ pub struct LearnedModel {
     points2: Vec<Point3<f64>>,
     patches: Vec<Vec<usize>>,
     tree0: KdTree3,
+    /// `points0` indexed for the hypotheses' inlier counts at the radius of
+    /// the parameters the model was made with (the tree answers any other).
+    grid0: RadiusGrid,
     features: SideFeatures,
     /// Which network (and precision) computed the features.
     pub network_key: String,
@@ -253,10 +256,12 @@ impl LearnedModel {
         let patches = patches_of(&points0, &points2, params.patch_points);
         let tree0 =
             KdTree3::with_nearest_grid(&points0, zerobp_core::registration::pac::ICP_REACH_FRAC * diameter_m, voxel0);
+        let grid0 = RadiusGrid::new(&points0, params.inlier_voxels * voxel0);
         Ok(Self {
             diameter_m,
             centre,
             voxel0_m: voxel0,
+            grid0,
             points0,
             normals0,
             points2,
@@ -466,8 +471,12 @@ pub fn register_report(
     let scene_patches = patches_of(&scene0, &scene2, params.patch_points);
     let top = top_pairs(&sim, no2, params.hypotheses);
     let thr = params.inlier_voxels * model.voxel0_m;
-    let count =
-        |camera_from_centred: &Rigid3, thr: f64| model.tree0.count_within(&scene0, &camera_from_centred.inverse(), thr);
+    // Most hypotheses are wrong and most of their points lie far from the
+    // model: the grid answers those from an empty cell, the tree only after
+    // a search (exactly the same counts; 90 % of the fine stage before).
+    let count = |camera_from_centred: &Rigid3, thr: f64| {
+        model.grid0.count_within_or_tree(&model.tree0, &scene0, &camera_from_centred.inverse(), thr)
+    };
     let mut current = coarse;
     let mut scored: Vec<(Rigid3, usize)> = vec![(coarse, count(&coarse, thr))];
     for _ in 0..params.fine_steps.max(1) {
