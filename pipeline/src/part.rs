@@ -35,6 +35,9 @@ pub enum Backend {
     Learned,
     /// The learned PAC network, static-QDQ int8 graphs.
     LearnedInt8,
+    /// The learned PAC network, dynamically quantized int8 graphs (weights
+    /// int8, activations quantized per call).
+    LearnedDyn8,
 }
 
 impl Backend {
@@ -44,6 +47,7 @@ impl Backend {
             Backend::Fpfh => "fpfh",
             Backend::Learned => "learned",
             Backend::LearnedInt8 => "learned-int8",
+            Backend::LearnedDyn8 => "learned-dyn8",
         }
     }
 
@@ -53,6 +57,7 @@ impl Backend {
             Backend::Fpfh => None,
             Backend::Learned => Some(zerobp_learned::Precision::Fp32),
             Backend::LearnedInt8 => Some(zerobp_learned::Precision::Int8),
+            Backend::LearnedDyn8 => Some(zerobp_learned::Precision::Dyn8),
         }
     }
 }
@@ -70,7 +75,10 @@ impl std::str::FromStr for Backend {
             "fpfh" => Ok(Backend::Fpfh),
             "learned" => Ok(Backend::Learned),
             "learned-int8" => Ok(Backend::LearnedInt8),
-            other => Err(format!("unknown backend \"{other}\": use \"fpfh\", \"learned\" or \"learned-int8\"")),
+            "learned-dyn8" => Ok(Backend::LearnedDyn8),
+            other => Err(format!(
+                "unknown backend \"{other}\": use \"fpfh\", \"learned\", \"learned-int8\" or \"learned-dyn8\""
+            )),
         }
     }
 }
@@ -278,5 +286,23 @@ pub struct PickSettings {
 impl Default for PickSettings {
     fn default() -> Self {
         Self { params: PickParams::default(), min_score: 0.2 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Backend;
+    use zerobp_learned::Precision;
+
+    #[test]
+    fn every_backend_name_parses_back_to_it_and_picks_its_precision() {
+        let all = [Backend::Fpfh, Backend::Learned, Backend::LearnedInt8, Backend::LearnedDyn8];
+        for b in all {
+            assert_eq!(b.as_str().parse::<Backend>(), Ok(b));
+        }
+        let precisions: Vec<Option<Precision>> = all.iter().map(|b| b.precision()).collect();
+        assert_eq!(precisions, [None, Some(Precision::Fp32), Some(Precision::Int8), Some(Precision::Dyn8)]);
+        let e = "learned-fp16".parse::<Backend>().expect_err("no such backend");
+        assert!(e.contains("learned-fp16") && e.contains("learned-dyn8"), "{e}");
     }
 }

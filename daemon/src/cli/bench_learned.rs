@@ -1,8 +1,8 @@
 //! The learned rows of `zerobp bench`: per-instance registration latency of
-//! the learned backend (fp32 and int8 graphs) against the handcrafted FPFH
-//! backend on the same synthetic partial views, timed interleaved in this
-//! process (fp32, int8, FPFH, fp32, …) so the ratios are comparable on a
-//! noisy machine. Skipped with a line saying why when ONNX Runtime or the
+//! the learned backend (fp32, static int8 and dynamic int8 graphs) against
+//! the handcrafted FPFH backend on the same synthetic partial views, timed
+//! interleaved in this process (fp32, int8, dyn8, FPFH, fp32, …) so the
+//! ratios are comparable on a noisy machine. Skipped with a line saying why when ONNX Runtime or the
 //! exported network is missing.
 
 use std::path::{Path, PathBuf};
@@ -27,9 +27,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Path>) -> Result<()> {
     let options = SessionOptions::default();
     let open = |p| PacGraphs::open(manifest, p, ort_lib, &options);
-    let (fp32, int8) = match (open(Precision::Fp32), open(Precision::Int8)) {
-        (Ok(a), Ok(b)) => (Arc::new(a), Arc::new(b)),
-        (Err(e), _) | (_, Err(e)) => {
+    let (fp32, int8, dyn8) = match (open(Precision::Fp32), open(Precision::Int8), open(Precision::Dyn8)) {
+        (Ok(a), Ok(b), Ok(c)) => (Arc::new(a), Arc::new(b), Arc::new(c)),
+        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
             println!("\nlearned backend rows skipped: {e}");
             return Ok(());
         }
@@ -43,9 +43,9 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
     let lp = LearnedParams::default();
     println!();
     println!(
-        "| instance | points | FPFH | learned fp32 | learned int8 | FPFH / fp32 | FPFH / int8 | fp32 / int8 | ADD<0.1d fpfh/fp32/int8 |"
+        "| instance | points | FPFH | learned fp32 | learned int8 | learned dyn8 | FPFH / fp32 | FPFH / int8 | FPFH / dyn8 | fp32 / int8 | fp32 / dyn8 | ADD<0.1d fpfh/fp32/int8/dyn8 |"
     );
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---|");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     let mut stages: Vec<(&str, zerobp_learned::register::Timings)> = Vec::new();
     for part in parts {
         let mesh = load_mesh(part, Units::Millimetres)?.mesh;
@@ -58,19 +58,24 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
         let t = Instant::now();
         let m8 = LearnedModel::new(&int8, &body.samples.points, &body.samples.normals, d, &lp)?;
         let model_int8_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let md8 = LearnedModel::new(&dyn8, &body.samples.points, &body.samples.normals, d, &lp)?;
+        let model_dyn8_s = t.elapsed().as_secs_f64();
         let name = part.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         println!(
-            "| {name}: model side (once per CAD model) | {} | - | {:.1} ms | {:.1} ms | - | - | {:.2}× | |",
+            "| {name}: model side (once per CAD model) | {} | - | {:.1} ms | {:.1} ms | {:.1} ms | - | - | - | {:.2}× | {:.2}× | |",
             body.samples.points.len(),
             model_fp32_s * 1e3,
             model_int8_s * 1e3,
-            model_fp32_s / model_int8_s
+            model_dyn8_s * 1e3,
+            model_fp32_s / model_int8_s,
+            model_fp32_s / model_dyn8_s
         );
         let view_samples = mesh.sample_surface(6000, 9);
         for (k, truth) in poses.iter().enumerate() {
             let scene = view_samples.facing_camera(truth);
-            let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
-            let mut ok = [false; 3];
+            let (mut a, mut b, mut c, mut e) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let mut ok = [false; 4];
             for _ in 0..reps {
                 let t = Instant::now();
                 let r = zerobp_learned::register::register_report(&m32, &scene, &fp32, &lp);
@@ -87,26 +92,37 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
                     stages.push(("int8", r.timings));
                 }
                 let t = Instant::now();
+                let r = zerobp_learned::register::register_report(&md8, &scene, &dyn8, &lp);
+                e.push(t.elapsed().as_secs_f64());
+                if let Ok(r) = &r {
+                    ok[3] = add(mesh.vertices(), &r.result.camera_from_model, truth) < 0.1 * d;
+                    stages.push(("dyn8", r.timings));
+                }
+                let t = Instant::now();
                 let r = register(&fpfh_model, &scene, &FpfhBackend, &params);
                 c.push(t.elapsed().as_secs_f64());
                 if let Ok(r) = &r {
                     ok[0] = add(mesh.vertices(), &r.camera_from_model, truth) < 0.1 * d;
                 }
             }
-            let (a, b, c) = (median(a), median(b), median(c));
+            let (a, b, c, e) = (median(a), median(b), median(c), median(e));
             let yn = |x: bool| if x { "y" } else { "n" };
             println!(
-                "| {name} view {k} | {} | {:.1} ms | {:.1} ms | {:.1} ms | {:.2}× | {:.2}× | {:.2}× | {}/{}/{} |",
+                "| {name} view {k} | {} | {:.1} ms | {:.1} ms | {:.1} ms | {:.1} ms | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {}/{}/{}/{} |",
                 scene.len(),
                 c * 1e3,
                 a * 1e3,
                 b * 1e3,
+                e * 1e3,
                 c / a,
                 c / b,
+                c / e,
                 a / b,
+                a / e,
                 yn(ok[0]),
                 yn(ok[1]),
-                yn(ok[2])
+                yn(ok[2]),
+                yn(ok[3])
             );
         }
     }
@@ -115,7 +131,7 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
         "| learned, per instance (median) | pyramid + normals | backbone | 3 PA layers | fine + hypotheses | ICP |"
     );
     println!("|---|---:|---:|---:|---:|---:|");
-    for which in ["fp32", "int8"] {
+    for which in ["fp32", "int8", "dyn8"] {
         let of = |f: fn(&zerobp_learned::register::Timings) -> f64| {
             median(stages.iter().filter(|s| s.0 == which).map(|s| f(&s.1)).collect()) * 1e3
         };

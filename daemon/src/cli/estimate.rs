@@ -93,8 +93,9 @@ pub struct EstimateArgs {
     /// on exactly the same instance clouds.
     #[arg(long)]
     export_segments: Option<PathBuf>,
-    /// Registration backend: fpfh (handcrafted), learned (ONNX fp32) or
-    /// learned-int8 (static-QDQ int8 graphs).
+    /// Registration backend: fpfh (handcrafted), learned (ONNX fp32),
+    /// learned-int8 (static-QDQ int8 graphs) or learned-dyn8 (dynamically
+    /// quantized int8 graphs).
     #[arg(long, default_value_t = Backend::Fpfh)]
     backend: Backend,
     /// The method's tunables (TOML, any subset of `--print-params`);

@@ -74,8 +74,8 @@ pub struct Config {
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorConfig {
-    /// "fpfh" (handcrafted, the default), "learned" (ONNX fp32) or
-    /// "learned-int8". When the learned network cannot be loaded (no ONNX
+    /// "fpfh" (handcrafted, the default), "learned" (ONNX fp32),
+    /// "learned-int8" (static int8) or "learned-dyn8" (dynamic int8). When the learned network cannot be loaded (no ONNX
     /// Runtime library, wrong version, damaged graphs) the daemon says why
     /// and serves with "fpfh".
     #[serde(default)]
