@@ -74,38 +74,28 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
         let view_samples = mesh.sample_surface(6000, 9);
         for (k, truth) in poses.iter().enumerate() {
             let scene = view_samples.facing_camera(truth);
-            let (mut a, mut b, mut c, mut e) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            // Times per precision (fp32, int8, dyn8), then FPFH's.
+            let learned = [("fp32", &m32, &fp32), ("int8", &m8, &int8), ("dyn8", &md8, &dyn8)];
+            let mut times: [Vec<f64>; 4] = Default::default();
             let mut ok = [false; 4];
             for _ in 0..reps {
-                let t = Instant::now();
-                let r = zerobp_learned::register::register_report(&m32, &scene, &fp32, &lp);
-                a.push(t.elapsed().as_secs_f64());
-                if let Ok(r) = &r {
-                    ok[1] = add(mesh.vertices(), &r.result.camera_from_model, truth) < 0.1 * d;
-                    stages.push(("fp32", r.timings));
-                }
-                let t = Instant::now();
-                let r = zerobp_learned::register::register_report(&m8, &scene, &int8, &lp);
-                b.push(t.elapsed().as_secs_f64());
-                if let Ok(r) = &r {
-                    ok[2] = add(mesh.vertices(), &r.result.camera_from_model, truth) < 0.1 * d;
-                    stages.push(("int8", r.timings));
-                }
-                let t = Instant::now();
-                let r = zerobp_learned::register::register_report(&md8, &scene, &dyn8, &lp);
-                e.push(t.elapsed().as_secs_f64());
-                if let Ok(r) = &r {
-                    ok[3] = add(mesh.vertices(), &r.result.camera_from_model, truth) < 0.1 * d;
-                    stages.push(("dyn8", r.timings));
+                for (slot, (which, model, graphs)) in learned.iter().enumerate() {
+                    let t = Instant::now();
+                    let r = zerobp_learned::register::register_report(model, &scene, graphs, &lp);
+                    times[slot].push(t.elapsed().as_secs_f64());
+                    if let Ok(r) = &r {
+                        ok[slot + 1] = add(mesh.vertices(), &r.result.camera_from_model, truth) < 0.1 * d;
+                        stages.push((which, r.timings));
+                    }
                 }
                 let t = Instant::now();
                 let r = register(&fpfh_model, &scene, &FpfhBackend, &params);
-                c.push(t.elapsed().as_secs_f64());
+                times[3].push(t.elapsed().as_secs_f64());
                 if let Ok(r) = &r {
                     ok[0] = add(mesh.vertices(), &r.camera_from_model, truth) < 0.1 * d;
                 }
             }
-            let (a, b, c, e) = (median(a), median(b), median(c), median(e));
+            let [a, b, e, c] = times.map(median);
             let yn = |x: bool| if x { "y" } else { "n" };
             println!(
                 "| {name} view {k} | {} | {:.1} ms | {:.1} ms | {:.1} ms | {:.1} ms | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {}/{}/{}/{} |",
