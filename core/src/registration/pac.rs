@@ -603,11 +603,8 @@ pub fn refine_hypotheses(
         ..icp_params
     };
     let tight = 0.5 * voxel_m;
-    // The same counts as the model's tree gives at `tight`, from a grid
-    // built for it (a fraction of a millisecond; the tree searched for
-    // every scene point of every agreement).
-    let model_grid = RadiusGrid::new(model.points, tight);
-    let on_model = |camera_from_centred: &Rigid3| model_grid.count_within(scene_points, &camera_from_centred.inverse());
+    let on_model =
+        |camera_from_centred: &Rigid3| model.tree.count_within(scene_points, &camera_from_centred.inverse(), tight);
     // Two-sided agreement: the share of scene points on the model, times the
     // share of camera-facing model points with a scene point near them (a
     // flipped plate explains the scene but predicts surface where none is).
