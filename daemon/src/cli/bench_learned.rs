@@ -2,8 +2,8 @@
 //! the learned backend (fp32, static int8 and dynamic int8 graphs) against
 //! the handcrafted FPFH backend on the same synthetic partial views, timed
 //! interleaved in this process (fp32, int8, dyn8, FPFH, fp32, …) so the
-//! ratios are comparable on a noisy machine. Skipped with a line saying why when ONNX Runtime or the
-//! exported network is missing.
+//! ratios are comparable on a noisy machine. Skipped with a line saying why
+//! when ONNX Runtime or the exported network is missing.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -52,15 +52,15 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
         let body = prepare_body(&mesh, &PrepareParams::default()).context("preparing the bench part")?;
         let d = body.diameter_m;
         let fpfh_model = PacModel::new(&body.samples.points, &body.samples.normals, d, &FpfhBackend, &params)?;
-        let t = Instant::now();
-        let m32 = LearnedModel::new(&fp32, &body.samples.points, &body.samples.normals, d, &lp)?;
-        let model_fp32_s = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let m8 = LearnedModel::new(&int8, &body.samples.points, &body.samples.normals, d, &lp)?;
-        let model_int8_s = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let md8 = LearnedModel::new(&dyn8, &body.samples.points, &body.samples.normals, d, &lp)?;
-        let model_dyn8_s = t.elapsed().as_secs_f64();
+        // The model side at each precision, timed.
+        let model_at = |graphs: &PacGraphs| -> Result<(LearnedModel, f64)> {
+            let t = Instant::now();
+            let m = LearnedModel::new(graphs, &body.samples.points, &body.samples.normals, d, &lp)?;
+            Ok((m, t.elapsed().as_secs_f64()))
+        };
+        let (m32, model_fp32_s) = model_at(&fp32)?;
+        let (m8, model_int8_s) = model_at(&int8)?;
+        let (md8, model_dyn8_s) = model_at(&dyn8)?;
         let name = part.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         println!(
             "| {name}: model side (once per CAD model) | {} | - | {:.1} ms | {:.1} ms | {:.1} ms | - | - | - | {:.2}× | {:.2}× | |",
@@ -95,20 +95,20 @@ pub fn run(parts: &[PathBuf], reps: usize, manifest: &Path, ort_lib: Option<&Pat
                     ok[0] = add(mesh.vertices(), &r.camera_from_model, truth) < 0.1 * d;
                 }
             }
-            let [a, b, e, c] = times.map(median);
+            let [fp32_s, int8_s, dyn8_s, fpfh_s] = times.map(median);
             let yn = |x: bool| if x { "y" } else { "n" };
             println!(
                 "| {name} view {k} | {} | {:.1} ms | {:.1} ms | {:.1} ms | {:.1} ms | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {:.2}× | {}/{}/{}/{} |",
                 scene.len(),
-                c * 1e3,
-                a * 1e3,
-                b * 1e3,
-                e * 1e3,
-                c / a,
-                c / b,
-                c / e,
-                a / b,
-                a / e,
+                fpfh_s * 1e3,
+                fp32_s * 1e3,
+                int8_s * 1e3,
+                dyn8_s * 1e3,
+                fpfh_s / fp32_s,
+                fpfh_s / int8_s,
+                fpfh_s / dyn8_s,
+                fp32_s / int8_s,
+                fp32_s / dyn8_s,
                 yn(ok[0]),
                 yn(ok[1]),
                 yn(ok[2]),

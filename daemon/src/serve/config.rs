@@ -75,9 +75,9 @@ pub struct Config {
 #[serde(deny_unknown_fields)]
 pub struct EstimatorConfig {
     /// "fpfh" (handcrafted, the default), "learned" (ONNX fp32),
-    /// "learned-int8" (static int8) or "learned-dyn8" (dynamic int8). When the learned network cannot be loaded (no ONNX
-    /// Runtime library, wrong version, damaged graphs) the daemon says why
-    /// and serves with "fpfh".
+    /// "learned-int8" (static int8) or "learned-dyn8" (dynamic int8). When
+    /// the learned network cannot be loaded (no ONNX Runtime library, wrong
+    /// version, damaged graphs) the daemon says why and serves with "fpfh".
     #[serde(default)]
     pub backend: Backend,
     /// The method's tunables (TOML, any subset of `zerobp estimate
