@@ -19,7 +19,8 @@
 //! is split at its boundaries and the pieces join the queue; what a good
 //! pose leaves of its own segment joins it as a new segment; a waiting
 //! segment that a believable pose already explains is that part's fragment
-//! and is not registered. Full-frame mode ([`crate::passes::register_segments`])
+//! and is not registered. When nothing picks from the segments, the seed
+//! crops ([`crate::passes::seed_crops`]) join the queue once. Full-frame mode ([`crate::passes::register_segments`])
 //! stays for `estimate` and `eval`, where every pose counts.
 
 use nalgebra::Point3;
@@ -36,7 +37,7 @@ use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{
     Candidate, explained, kept, par_map, pixel_points, pose_distance, register_unsearched, remainders_of, rescue,
-    split_pieces, twin_ambiguity,
+    seed_crops, split_pieces, twin_ambiguity,
 };
 use crate::recall::Recalled;
 
@@ -185,6 +186,9 @@ pub struct FirstResult {
     /// Poses not picked because a twin agrees nearly as well
     /// ([`crate::params::Twins::pick_margin`]).
     pub ambiguous: usize,
+    /// Crops at the top of what no believable pose explained, queued once
+    /// nothing picked from the segments ([`crate::passes::SeedCrops`]).
+    pub seed_crops: usize,
 }
 
 /// The best pick so far and what the grasp checks saw.
@@ -332,6 +336,9 @@ pub fn pick_first(
     // around only when nothing else picks (the search is as costly as a
     // registration and its poses are picked only at a high verification).
     let mut to_search: Vec<(Vec<u32>, (Rigid3, f64))> = Vec::new();
+    // Crops at the top of what no believable pose explains, queued once
+    // nothing picks from the segments.
+    let (mut seeded, mut n_seeds) = (false, 0usize);
     while registrations < budget && !should_stop() {
         // A waiting segment mostly explained by a believable pose is that
         // part's fragment.
@@ -348,11 +355,28 @@ pub fn pick_first(
         });
         fragments += before - queue.len();
         if queue.is_empty() {
-            // Unchanged segments no recalled pose explains gave no pose on
-            // this same depth last cycle: tried only when nothing picks.
-            if tried.best.is_none() && !deferred.is_empty() {
-                queue.append(&mut deferred);
-                continue;
+            if tried.best.is_none() {
+                // Nothing picks from the segments: crops at the top of what
+                // no believable pose explains, once — before the unchanged
+                // segments, which gave no pick on this same depth last
+                // cycle (a retry tries what it has not tried).
+                if !seeded {
+                    seeded = true;
+                    let crops = seed_crops(df, segs, &poses, model, params);
+                    n_seeds = crops.len();
+                    if !crops.is_empty() {
+                        for c in crops {
+                            queue.push(derived(df, c, &mut labels, bin, model.diameter_m, pf));
+                        }
+                        continue;
+                    }
+                } // Unchanged segments no recalled pose explains gave no pose
+                // on this same depth last cycle: tried only when nothing
+                // picks.
+                if !deferred.is_empty() {
+                    queue.append(&mut deferred);
+                    continue;
+                }
             }
             break;
         }
@@ -483,6 +507,7 @@ pub fn pick_first(
         found_after,
         repeats,
         ambiguous,
+        seed_crops = n_seeds,
         "pick-first cycle"
     );
     FirstResult {
@@ -500,6 +525,7 @@ pub fn pick_first(
         found_after,
         repeats_of_misses: repeats,
         ambiguous,
+        seed_crops: n_seeds,
     }
 }
 
@@ -870,13 +896,25 @@ mod tests {
         // The quarter turn of a plate is one of its twins: without them the
         // search has to find it.
         p.part.part.near_symmetries.clear();
-        let r = run(&p, &PipelineParams::default());
-        assert_eq!((r.registrations, r.searched), (1, 1), "{}", brief(&r));
-        let pose = picked_pose(&r);
+        let mut no_seeds = PipelineParams::default();
+        no_seeds.second_pass.seed_crops = 0;
+        let r = run(&p, &no_seeds);
+        assert_eq!((r.registrations, r.searched, r.seed_crops), (1, 1, 0), "{}", brief(&r));
         let tol = PipelineParams::default().verify.tol_m(p.part.part.diameter_m);
-        let v = verify_pose(&p.df, &p.part.part.points, &p.part.part.normals, &pose, tol);
+        let on_plate = |r: &FirstResult| {
+            let pose = picked_pose(r);
+            verify_pose(&p.df, &p.part.part.points, &p.part.part.normals, &pose, tol)
+        };
+        let v = on_plate(&r);
         assert!(v.score > 0.9, "the searched pose lies on the plate: {v:?}");
         assert_eq!(r.found_after, Some(1));
+        // With the seed crops, the plate's crop is registered first (this
+        // registrar turns it the same way) and the search comes after.
+        let r = run(&p, &PipelineParams::default());
+        assert_eq!((r.registrations, r.seed_crops), (2, 1), "{}", brief(&r));
+        assert!(r.searched >= 1, "{}", brief(&r));
+        let v = on_plate(&r);
+        assert!(v.score > 0.9, "the searched pose lies on the plate: {v:?}");
         // Beside a plate that registers right, the turned one is not
         // searched: the other is picked.
         let p = turned(pile_at(vec![at(-0.05, 0.0, 0.0, 0.3), at(0.05, 0.0, 0.0, 0.0)]), 0);

@@ -101,6 +101,14 @@ pub struct SecondPass {
     /// its top ([`crate::passes::top_crop`]; 0 = none). Chosen on the dev
     /// suite among 0.3–0.7 (BENCHMARKS.md, session 14).
     pub top_crop_frac: f64,
+    /// After the passes, this many crops at the top of the segments' pixels
+    /// that no believable pose explains are registered
+    /// ([`crate::passes::seed_crops`]; 0 = none); the pick-first cycle
+    /// queues them once nothing picks from the segments. Chosen on the dev
+    /// suite among 0–16 (BENCHMARKS.md, session 17)…
+    pub seed_crops: usize,
+    /// …each a ball of this fraction of the diameter around its seed.
+    pub seed_crop_frac: f64,
 }
 
 impl Default for SecondPass {
@@ -116,6 +124,8 @@ impl Default for SecondPass {
             failed_score: 0.15,
             pieces_per_split: 2,
             top_crop_frac: 0.4,
+            seed_crops: 12,
+            seed_crop_frac: 0.5,
         }
     }
 }

@@ -1,4 +1,4 @@
-//! The two registration passes over a frame's segments.
+//! The registration passes over a frame's segments.
 //!
 //! Zero-shot segmentation errs both ways: a part with a concave crease
 //! splits into fragments, and two parts meeting smoothly stay one segment.
@@ -9,7 +9,8 @@
 //! part-sized piece, are registered as a segment of their own. A segment
 //! whose own pose fails verification is split where its boundaries are
 //! mostly concave ([`split_by_boundaries`]) and its largest pieces are
-//! registered.
+//! registered. A third pass does without the segments: balls at the top of
+//! what no believable pose explains ([`seed_crops`]) are registered too.
 
 use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::depth::DepthFrame;
@@ -459,6 +460,72 @@ pub(crate) fn top_crop(
     (crop.len() >= min_pixels && (crop.len() as f64) < 0.85 * pixels.len() as f64).then_some(crop)
 }
 
+/// Crops of the frame that no segment boundary gave: up to `count` balls
+/// of `second_pass.seed_crop_frac` of the diameter (in 3D) around the
+/// highest of the segments' pixels that no believable pose in `poses`
+/// explains, each the connected piece around its seed, highest first and
+/// disjoint. Where parts lie on each other along a smooth seam, one
+/// segment holds several and its split may cut across them; a ball at the
+/// pile's top holds mostly the part on top whatever the segments say. The
+/// crops are chosen together: two may hold one part seen two ways (on the
+/// dev suite that found more than choosing each after the last one's pose
+/// had explained its pixels: AR 0.672 against 0.662 at 8 crops). Seeds
+/// whose piece is smaller than the smallest segment at its depth are
+/// passed over (their pixels are used up all the same).
+pub(crate) fn seed_crops(
+    df: &DepthFrame,
+    segs: &[Segment],
+    poses: &[(Rigid3, f64)],
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Vec<Vec<u32>> {
+    let sp = &params.second_pass;
+    let (count, r) = (sp.seed_crops, sp.seed_crop_frac * model.diameter_m);
+    if count == 0 || r <= 0.0 {
+        return Vec::new();
+    }
+    let lists: Vec<&[u32]> = segs.iter().map(|s| s.pixels.as_slice()).collect();
+    let mut free: Vec<(u32, Vector3<f64>)> =
+        union_sorted(&lists).into_iter().filter_map(|i| df.point_at(i as usize).map(|p| (i, p.coords))).collect();
+    let tol = sp.explain_tol_frac * model.diameter_m;
+    for (pose, _) in poses.iter().filter(|p| p.1 >= sp.believable_score) {
+        let c = (pose * model.centroid).coords;
+        let inv = pose.inverse();
+        free.retain(|(_, p)| {
+            (p - c).norm() > model.diameter_m || !model.tree.has_within(&(inv * Point3::from(*p)), tol)
+        });
+    }
+    let mut crops = Vec::new();
+    // A few seeds per crop at most: seeds whose piece is too small use
+    // their pixels up too.
+    for _ in 0..4 * count {
+        if crops.len() >= count || free.is_empty() {
+            break;
+        }
+        // The seed: the nearest point to the camera after the nearest
+        // thousandth (single noisy pixels).
+        let mut order: Vec<usize> = (0..free.len()).collect();
+        let skip = (free.len() / 1000).min(free.len() - 1);
+        order.select_nth_unstable_by(skip, |&a, &b| free[a].1.norm().total_cmp(&free[b].1.norm()));
+        let seed = free[order[skip]];
+        let near: Vec<u32> = free.iter().filter(|p| (p.1 - seed.1).norm() <= r).map(|p| p.0).collect();
+        let piece = components(&near, df.width()).into_iter().find(|c| c.binary_search(&seed.0).is_ok());
+        let taken: std::collections::HashSet<u32> = near.iter().copied().collect();
+        free.retain(|p| !taken.contains(&p.0));
+        let min_pixels = min_segment_pixels(
+            df,
+            model.diameter_m,
+            seed.1.z,
+            params.segment.min_pixels,
+            params.budget.min_segment_frac,
+        );
+        if let Some(piece) = piece.filter(|c| c.len() >= min_pixels) {
+            crops.push(piece);
+        }
+    }
+    crops
+}
+
 /// Whether `a` and `b` place one instance of `model` (the duplicate test
 /// of [`kept`]).
 pub(crate) fn same_instance(a: &Rigid3, b: &Rigid3, model: &PartModel, params: &PipelineParams) -> bool {
@@ -477,7 +544,7 @@ pub(crate) fn kept(poses: &[(Rigid3, f64)], model: &PartModel, params: &Pipeline
     suppress_duplicates(poses, |a, b| same_instance(a, b, model, params))
 }
 
-/// Registers the frame's segments to `model` in two passes (see the module
+/// Registers the frame's segments to `model` in three passes (see the module
 /// documentation), verifies each pose against the depth and drops
 /// duplicates.
 ///
@@ -588,6 +655,13 @@ pub fn register_segments(
             None => poses.push(Some(r)),
         }
     }
+    // Third: crops at the top of what no believable pose explains.
+    let mut poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
+    let crops = seed_crops(df, segs, &poses, model, params);
+    let n_crops = crops.len();
+    let third = par_map(&crops, threads, should_stop, &|c: &Vec<u32>| register_pixels(df, c, model, params));
+    registrations += third.iter().filter(|p| p.is_some()).count();
+    poses.extend(third.into_iter().flatten());
     tracing::debug!(
         segments = first.len(),
         registered = n_first,
@@ -595,9 +669,9 @@ pub fn register_segments(
         remainders = n_remainders,
         splits = n_splits,
         second_pass = second.len(),
+        seed_crops = n_crops,
         "registration passes"
     );
-    let poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
     let keep = kept(&poses, model, params);
     let mut candidates: Vec<Candidate> =
         keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
@@ -833,6 +907,45 @@ mod tests {
         // Off, or a crop that keeps nearly everything: none.
         assert_eq!(top_crop(&df, &all, d, 0.0, 50), None);
         assert_eq!(top_crop(&df, &all, d, 5.0, 50), None);
+    }
+
+    #[test]
+    fn seed_crops_start_at_the_top_and_pass_over_what_a_pose_explains() {
+        // The stacked plates of the top crop, as one segment.
+        let plate = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.002), Point3::new(0.03, 0.02, 0.002));
+        let lower = Rigid3::new(Vector3::new(-0.02, 0.0, 0.40), Vector3::new(0.0, 0.0, 0.0));
+        let upper = Rigid3::new(Vector3::new(0.02, 0.005, 0.394), Vector3::new(0.0, 0.15, 0.3));
+        let (df, owner) = render(&[(&plate, lower), (&plate, upper)]);
+        let all: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] > 0).map(|i| i as u32).collect();
+        let segs = vec![Segment::from_pixels(&df, all.clone())];
+        let model = model_of(&plate);
+        let mut params = PipelineParams::default();
+        params.second_pass.seed_crop_frac = 0.6;
+        let on = |crop: &[u32], n: u8| crop.iter().filter(|&&i| owner[i as usize] == n).count();
+        let crops = |poses: &[(Rigid3, f64)], n: usize, params: &PipelineParams| {
+            let mut params = params.clone();
+            params.second_pass.seed_crops = n;
+            seed_crops(&df, &segs, poses, &model, &params)
+        };
+        let first = crops(&[], 1, &params);
+        assert_eq!(first.len(), 1, "one crop asked for");
+        let top = &first[0];
+        assert!(on(top, 2) as f64 >= 0.7 * top.len() as f64, "mostly the upper plate: {} of {}", on(top, 2), top.len());
+        assert!(top.len() < all.len(), "a crop, not the segment");
+        // Two crops are disjoint, the first at the top.
+        let two = crops(&[], 2, &params);
+        assert_eq!(two[0], *top);
+        assert!(two.get(1).is_none_or(|c| c.iter().all(|p| top.binary_search(p).is_err())), "disjoint");
+        // With the upper plate explained by a believable pose, the crop is
+        // the lower one; a pose below the believable score explains nothing.
+        let below = crops(&[(upper, 0.9)], 1, &params);
+        assert_eq!(below.len(), 1);
+        assert!(on(&below[0], 1) as f64 >= 0.9 * below[0].len() as f64, "the lower plate");
+        assert_eq!(crops(&[(upper, 0.1)], 1, &params)[0], *top);
+        // Off: none.
+        assert!(crops(&[], 0, &params).is_empty());
+        params.second_pass.seed_crop_frac = 0.0;
+        assert!(crops(&[], 3, &params).is_empty());
     }
 
     #[test]

@@ -132,6 +132,9 @@ pub struct FramePick {
     /// Feasible picks refused because a twin of their pose agrees nearly
     /// as well ([`crate::params::Twins::pick_margin`]).
     pub ambiguous: usize,
+    /// Pick-first: crops at the top of what no believable pose explained,
+    /// registered once nothing picked from the segments.
+    pub seed_crops: usize,
     /// The pick, or why there is none.
     pub outcome: Result<PickChoice, NoPick>,
     /// Poses of the last cycle re-verified on this frame and offered.
@@ -196,6 +199,7 @@ pub fn pick_in_frame(
         found_after: None,
         repeats_of_misses: 0,
         ambiguous: 0,
+        seed_crops: 0,
         outcome: Err(NoPick { reason, hurdle: None, text }),
         reused: 0,
         recall: None,
@@ -213,6 +217,7 @@ pub fn pick_in_frame(
     let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
     let (mut reused, mut recall, mut searched, mut found_after, mut repeats_of_misses, mut ambiguous) =
         (0, None, 0, None, 0, 0);
+    let mut seed_crops = 0;
     let (cands, found, registrations, stopped_on_bound, choice) = if params.pick_first.enabled {
         let recalled = match frame.last {
             Some(last) if params.reuse.enabled => {
@@ -228,6 +233,7 @@ pub fn pick_in_frame(
         found_after = r.found_after;
         repeats_of_misses = r.repeats_of_misses;
         ambiguous = r.ambiguous;
+        seed_crops = r.seed_crops;
         if params.reuse.enabled {
             let sent = r.choice.as_ref().ok().map(|c| r.candidates[c.candidate].camera_from_model);
             // Only poses that could be picked are worth re-verifying.
@@ -311,6 +317,7 @@ pub fn pick_in_frame(
         found_after,
         repeats_of_misses,
         ambiguous,
+        seed_crops,
         outcome,
         reused,
         recall,

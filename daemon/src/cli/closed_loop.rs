@@ -297,7 +297,7 @@ pub fn run_cell(
                 good_until_2 += u32::from(good);
             }
             eprintln!(
-                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} repeats of a missed pick not sent, {} ambiguous not sent, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
+                "[bin {}/{} trigger {}] {status}; {} parts were in the bin; {} registrations{}, {} reused, {} searched, {} seed crops, {} repeats of a missed pick not sent, {} ambiguous not sent, {} segments{}; vision {ms:.0} ms, capture {:.0} ms",
                 b + 1,
                 a.bins,
                 run.triggers,
@@ -306,6 +306,7 @@ pub fn run_cell(
                 result.found_after.map(|n| format!(" (the pick found after {n})")).unwrap_or_default(),
                 result.reused,
                 result.searched,
+                result.seed_crops,
                 result.repeats_of_misses,
                 result.ambiguous,
                 result.segments,
