@@ -888,15 +888,22 @@ mod tests {
         assert_eq!((r.registrations, r.candidates.len()), (0, 0));
     }
 
-    #[test]
-    fn the_top_crop_of_two_stacked_plates_holds_the_upper_one() {
-        // Two 60 × 40 × 4 mm plates, the upper one lying across the lower
-        // one's end, seen as one segment (no boundary between them).
+    /// Two 60 × 40 × 4 mm plates, the upper one (owner 2) lying across the
+    /// lower one's end (owner 1): the plate, the upper pose, the frame, the
+    /// owner of each pixel and the pixels of both.
+    fn stacked_plates() -> (TriMesh, Rigid3, DepthFrame, Vec<u8>, Vec<u32>) {
         let plate = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.002), Point3::new(0.03, 0.02, 0.002));
         let lower = Rigid3::new(Vector3::new(-0.02, 0.0, 0.40), Vector3::new(0.0, 0.0, 0.0));
         let upper = Rigid3::new(Vector3::new(0.02, 0.005, 0.394), Vector3::new(0.0, 0.15, 0.3));
         let (df, owner) = render(&[(&plate, lower), (&plate, upper)]);
         let all: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] > 0).map(|i| i as u32).collect();
+        (plate, upper, df, owner, all)
+    }
+
+    #[test]
+    fn the_top_crop_of_two_stacked_plates_holds_the_upper_one() {
+        // Seen as one segment (no boundary between them).
+        let (plate, _, df, owner, all) = stacked_plates();
         let d = plate.diameter();
         let crop = top_crop(&df, &all, d, 0.6, 50).expect("a crop");
         let on_upper = crop.iter().filter(|&&i| owner[i as usize] == 2).count();
@@ -912,11 +919,7 @@ mod tests {
     #[test]
     fn seed_crops_start_at_the_top_and_pass_over_what_a_pose_explains() {
         // The stacked plates of the top crop, as one segment.
-        let plate = TriMesh::cuboid(Point3::new(-0.03, -0.02, -0.002), Point3::new(0.03, 0.02, 0.002));
-        let lower = Rigid3::new(Vector3::new(-0.02, 0.0, 0.40), Vector3::new(0.0, 0.0, 0.0));
-        let upper = Rigid3::new(Vector3::new(0.02, 0.005, 0.394), Vector3::new(0.0, 0.15, 0.3));
-        let (df, owner) = render(&[(&plate, lower), (&plate, upper)]);
-        let all: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] > 0).map(|i| i as u32).collect();
+        let (plate, upper, df, owner, all) = stacked_plates();
         let segs = vec![Segment::from_pixels(&df, all.clone())];
         let model = model_of(&plate);
         let mut params = PipelineParams::default();
