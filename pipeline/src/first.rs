@@ -20,8 +20,9 @@
 //! pose leaves of its own segment joins it as a new segment; a waiting
 //! segment that a believable pose already explains is that part's fragment
 //! and is not registered. When nothing picks from the segments, the seed
-//! crops ([`crate::passes::seed_crops`]) join the queue once. Full-frame mode ([`crate::passes::register_segments`])
-//! stays for `estimate` and `eval`, where every pose counts.
+//! crops ([`crate::passes::seed_crops`]) join the queue once. Full-frame
+//! mode ([`crate::passes::register_segments`]) stays for `estimate` and
+//! `eval`, where every pose counts.
 
 use nalgebra::Point3;
 use zerobp_core::frame::bin::BinBox;
@@ -187,7 +188,7 @@ pub struct FirstResult {
     /// ([`crate::params::Twins::pick_margin`]).
     pub ambiguous: usize,
     /// Crops at the top of what no believable pose explained, queued once
-    /// nothing picked from the segments ([`crate::passes::SeedCrops`]).
+    /// nothing picked from the segments ([`crate::passes::seed_crops`]).
     pub seed_crops: usize,
 }
 
@@ -364,13 +365,14 @@ pub fn pick_first(
                     seeded = true;
                     let crops = seed_crops(df, segs, &poses, model, params);
                     n_seeds = crops.len();
-                    if !crops.is_empty() {
-                        for c in crops {
-                            queue.push(derived(df, c, &mut labels, bin, model.diameter_m, pf));
-                        }
+                    for c in crops {
+                        queue.push(derived(df, c, &mut labels, bin, model.diameter_m, pf));
+                    }
+                    if n_seeds > 0 {
                         continue;
                     }
-                } // Unchanged segments no recalled pose explains gave no pose
+                }
+                // Unchanged segments no recalled pose explains gave no pose
                 // on this same depth last cycle: tried only when nothing
                 // picks.
                 if !deferred.is_empty() {

@@ -460,11 +460,11 @@ pub(crate) fn top_crop(
     (crop.len() >= min_pixels && (crop.len() as f64) < 0.85 * pixels.len() as f64).then_some(crop)
 }
 
-/// Crops of the frame that no segment boundary gave: up to `count` balls
-/// of `second_pass.seed_crop_frac` of the diameter (in 3D) around the
-/// highest of the segments' pixels that no believable pose in `poses`
-/// explains, each the connected piece around its seed, highest first and
-/// disjoint. Where parts lie on each other along a smooth seam, one
+/// Crops of the frame that no segment boundary gave: up to
+/// `second_pass.seed_crops` balls of `second_pass.seed_crop_frac` of the
+/// diameter (in 3D) around the highest of the segments' pixels that no
+/// believable pose in `poses` explains, each the connected piece around its
+/// seed, highest first and disjoint. Where parts lie on each other along a smooth seam, one
 /// segment holds several and its split may cut across them; a ball at the
 /// pile's top holds mostly the part on top whatever the segments say. The
 /// crops are chosen together: two may hold one part seen two ways (on the
@@ -510,8 +510,8 @@ pub(crate) fn seed_crops(
         let seed = free[order[skip]];
         let near: Vec<u32> = free.iter().filter(|p| (p.1 - seed.1).norm() <= r).map(|p| p.0).collect();
         let piece = components(&near, df.width()).into_iter().find(|c| c.binary_search(&seed.0).is_ok());
-        let taken: std::collections::HashSet<u32> = near.iter().copied().collect();
-        free.retain(|p| !taken.contains(&p.0));
+        // `free` and so `near` are in pixel order.
+        free.retain(|p| near.binary_search(&p.0).is_err());
         let min_pixels = min_segment_pixels(
             df,
             model.diameter_m,
