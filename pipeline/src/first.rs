@@ -38,7 +38,7 @@ use crate::params::{PickFirst, PipelineParams};
 use crate::part::{PickSettings, PickablePart};
 use crate::passes::{
     Candidate, explained, kept, par_map, pixel_points, pose_distance, register_unsearched, remainders_of, rescue,
-    seed_crops, split_pieces, twin_ambiguity,
+    seed_crops, split_pieces, twin_ambiguous,
 };
 use crate::recall::Recalled;
 
@@ -241,7 +241,6 @@ impl Tried {
         let before = ks.len();
         let mut ks: Vec<usize> = ks.into_iter().filter(|&k| !self.repeats_a_miss(&poses[k].0, part, params)).collect();
         self.repeats += before - ks.len();
-        let margin = params.twins.pick_margin;
         let mut first = true;
         while !ks.is_empty() {
             let new: Vec<PoseCandidate> = ks
@@ -265,9 +264,7 @@ impl Tried {
             if self.best.as_ref().is_some_and(|b| c.rank <= b.0.rank) {
                 return;
             }
-            if margin > 0.0
-                && twin_ambiguity(df, &pixel_points(df, &pixels[k]), &part.part, &poses[k].0, params) >= 1.0 - margin
-            {
+            if twin_ambiguous(df, &pixel_points(df, &pixels[k]), &part.part, &poses[k].0, params) {
                 self.ambiguous += 1;
                 ks.remove(c.candidate);
                 continue;

@@ -180,6 +180,30 @@ pub struct Twins {
     /// the diameter from the pose ([`crate::passes::pose_distance`]; the
     /// closed-loop judge's tolerance).
     pub pick_distinct_frac: f64,
+    /// …unless the pixels that tell the two apart speak for the pose
+    /// ([`crate::passes::TwinEvidence`]: measured points on one surface
+    /// and off the other, and pixels the camera sees through where only
+    /// the other places surface): at least `evidence_min` of them, and
+    /// this many times as many as speak for the twin — nearly unanimous.
+    /// 10 was chosen over 3 on the closed-loop cell's seeds 1 and 2 (3
+    /// sent one more wrong pose, a roll 31° off; BENCHMARKS.md, session
+    /// 18).
+    pub pick_evidence_ratio: f64,
+    /// The fewest pixels that speak for one of two twins before they
+    /// decide between them (0 = they never do: the whole-surface
+    /// agreement alone decides, as in sessions 12–17).
+    pub evidence_min: usize,
+    /// A measured point speaks for one of the two when it lies within the
+    /// judge's tolerance of its surface and farther than this many times
+    /// the tolerance from the other's.
+    pub evidence_apart: f64,
+    /// When a registration's twins are judged, one agreeing within this
+    /// share of the best replaces it when the pixels that tell the two
+    /// apart speak for it `resolve_evidence_ratio` times as often (0 = the
+    /// best whole-surface agreement wins). Dev suite, calibrated bin:
+    /// AR top-layer 0.686 → 0.693 at 0.05 and ratio 3 (ratio 10: 0.688).
+    pub resolve_evidence_margin: f64,
+    pub resolve_evidence_ratio: f64,
 }
 
 impl Default for Twins {
@@ -201,6 +225,11 @@ impl Default for Twins {
             resolve_rounds: 1,
             pick_margin: 0.05,
             pick_distinct_frac: 0.1,
+            pick_evidence_ratio: 10.0,
+            evidence_min: 20,
+            evidence_apart: 1.0,
+            resolve_evidence_margin: 0.05,
+            resolve_evidence_ratio: 3.0,
         }
     }
 }

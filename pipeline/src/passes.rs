@@ -74,6 +74,23 @@ pub fn resolve_near_symmetry(
                 best = k;
             }
         }
+        // Among those that agree nearly as well and place the part
+        // distinctly apart (twins closer are the same answer), the pixels
+        // that tell two apart decide.
+        let margin = params.twins.resolve_evidence_margin;
+        if margin > 0.0 {
+            let floor = (1.0 - margin) * judged[best].1;
+            let distinct = params.twins.pick_distinct_frac * model.diameter_m;
+            for k in 0..judged.len() {
+                if k == best || judged[k].1 < floor || pose_distance(model, &judged[best].0, &judged[k].0) < distinct {
+                    continue;
+                }
+                let ev = twin_evidence(df, points, model, &judged[best].0, &judged[k].0, params);
+                if ev.swapped().favours_pose(params.twins.evidence_min, params.twins.resolve_evidence_ratio) {
+                    best = k;
+                }
+            }
+        }
         if best == 0 {
             break;
         }
@@ -82,32 +99,156 @@ pub fn resolve_near_symmetry(
     pose
 }
 
-/// How close the best distinct twin of `pose` comes to it on this frame:
-/// its judged agreement over the pose's (0 without twins; 1 or more when
-/// a twin agrees as well or better). A pose whose twin agrees nearly as
-/// well is a coin toss between two rotations the view cannot tell apart.
-pub fn twin_ambiguity(
+/// Whether the view cannot tell `pose` from one of its distinct twins, so
+/// that sending it would be a coin toss between two rotations: a twin that
+/// places the part at least `twins.pick_distinct_frac` of the diameter away
+/// (an exactly symmetric part's flip that maps it onto itself is the same
+/// answer) agrees with the frame, judged on `points`, within
+/// `twins.pick_margin` of the pose's agreement (1 − margin of it or more),
+/// and the pixels where the two place the surface differently do not speak
+/// for the pose ([`twin_evidence`], `twins.evidence_min` and
+/// `pick_evidence_ratio`). Never with `pick_margin` 0.
+pub fn twin_ambiguous(
     df: &DepthFrame,
     points: &[Point3<f64>],
     model: &PartModel,
     pose: &Rigid3,
     params: &PipelineParams,
-) -> f64 {
-    let Some(judged) = judge_twins(df, points, model, pose, params) else { return 0.0 };
-    let own = judged[0].1;
-    // A twin that places the part within the pick's tolerance of the pose
-    // (an exactly symmetric part's flip that maps it onto itself) is the
-    // same answer: no rival.
-    let distinct = params.twins.pick_distinct_frac * model.diameter_m;
-    let rival =
-        judged[1..].iter().filter(|t| pose_distance(model, pose, &t.0) >= distinct).map(|t| t.1).fold(0.0, f64::max);
-    if own > 0.0 {
-        rival / own
-    } else if rival > 0.0 {
-        f64::INFINITY
-    } else {
-        0.0
+) -> bool {
+    let tw = &params.twins;
+    if tw.pick_margin <= 0.0 {
+        return false;
     }
+    let Some(judged) = judge_twins(df, points, model, pose, params) else { return false };
+    let own = judged[0].1;
+    let distinct = tw.pick_distinct_frac * model.diameter_m;
+    judged[1..]
+        .iter()
+        .filter(|t| if own > 0.0 { t.1 / own >= 1.0 - tw.pick_margin } else { t.1 > 0.0 })
+        .filter(|t| pose_distance(model, pose, &t.0) >= distinct)
+        .any(|t| {
+            let ev = twin_evidence(df, points, model, pose, &t.0, params);
+            let told_apart = ev.favours_pose(tw.evidence_min, tw.pick_evidence_ratio);
+            tracing::debug!(
+                agreement = t.1 / own.max(f64::MIN_POSITIVE),
+                for_pose = ev.for_pose,
+                for_twin = ev.for_twin,
+                told_apart,
+                "a twin agrees nearly as well"
+            );
+            !told_apart
+        })
+}
+
+/// What tells a pose from its twin on one frame, in pixels, counted only
+/// where the two place the part's surface differently: the judge's whole-
+/// surface agreement ([`judge_twins`]) averages a keyway or a chamfer away
+/// when it is a few per cent of the view, but those are the pixels that
+/// decide.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct TwinEvidence {
+    /// Measured points on the pose's surface and off the twin's, and
+    /// pixels where the camera sees through surface only the twin places.
+    pub for_pose: usize,
+    /// The same the other way round.
+    pub for_twin: usize,
+}
+
+impl TwinEvidence {
+    /// The evidence for the twin against the pose.
+    pub fn swapped(&self) -> TwinEvidence {
+        TwinEvidence { for_pose: self.for_twin, for_twin: self.for_pose }
+    }
+
+    /// The pose wins on the pixels that tell the two apart: at least
+    /// `min` of them speak for it, and `ratio` times as many as for the
+    /// twin. Never with `min` 0.
+    pub fn favours_pose(&self, min: usize, ratio: f64) -> bool {
+        min > 0 && self.for_pose >= min && self.for_pose as f64 >= ratio * self.for_twin as f64
+    }
+}
+
+/// [`TwinEvidence`] for `pose` against `twin` on `points` (the measured
+/// points registered, camera frame) and the frame's depth. A measured point
+/// counts for the one whose dense surface lies within the judge's tolerance
+/// of it when the other's lies farther than `twins.evidence_apart` times
+/// that; a pixel counts against the one that places camera-facing surface
+/// there, farther than the other's from it, with the depth measured behind
+/// it (the camera sees through).
+pub fn twin_evidence(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    twin: &Rigid3,
+    params: &PipelineParams,
+) -> TwinEvidence {
+    let tw = &params.twins;
+    let fine = tw.judge_tol_m(model.diameter_m);
+    let apart = tw.evidence_apart * fine;
+    let (pose_inv, twin_inv) = (pose.inverse(), twin.inverse());
+    let near = |m: &Rigid3, q: &Point3<f64>, r: f64| dense_has_within(model, &(m * q), r);
+    let mut ev = TwinEvidence::default();
+    for q in points {
+        let (on_pose, on_twin) = (near(&pose_inv, q, fine), near(&twin_inv, q, fine));
+        if on_pose && !on_twin && !near(&twin_inv, q, apart) {
+            ev.for_pose += 1;
+        } else if on_twin && !on_pose && !near(&pose_inv, q, apart) {
+            ev.for_twin += 1;
+        }
+    }
+    ev.for_twin += seen_through(df, model, pose, twin, fine, apart, tw.judge_min_facing_cos);
+    ev.for_pose += seen_through(df, model, twin, pose, fine, apart, tw.judge_min_facing_cos);
+    ev
+}
+
+/// Whether a dense sample lies within `radius` of `q` (model frame): the
+/// grid built for the judge's tolerance answers that radius, the tree any
+/// other (the same answers).
+fn dense_has_within(model: &PartModel, q: &Point3<f64>, radius: f64) -> bool {
+    if model.dense_grid.radius() == radius {
+        model.dense_grid.has_within(q)
+    } else {
+        model.dense_tree.has_within(q, radius)
+    }
+}
+
+/// The pixels where `a` places camera-facing surface (within
+/// acos(`min_facing_cos`) of the viewing ray) that `b` has no surface within
+/// `apart` of, and the depth is measured more than `tol` behind it.
+fn seen_through(
+    df: &DepthFrame,
+    model: &PartModel,
+    a: &Rigid3,
+    b: &Rigid3,
+    tol: f64,
+    apart: f64,
+    min_facing_cos: f64,
+) -> usize {
+    let k = &df.intrinsics;
+    let b_from_a = b.inverse() * a;
+    let mut pixels: Vec<u32> = Vec::new();
+    for (p, n) in model.dense_points.iter().zip(&model.dense_normals) {
+        let pc = a * p;
+        let facing = -(a.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
+        if facing <= min_facing_cos.max(0.0) {
+            continue;
+        }
+        let Some(px) = k.project(&pc) else { continue };
+        let (u, v) = (px.x.round(), px.y.round());
+        if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
+            continue;
+        }
+        let i = v as u32 * k.width + u as u32;
+        let z = df.depth_at(i as usize) as f64;
+        if z <= 0.0 || z - pc.z <= tol || dense_has_within(model, &(b_from_a * p), apart) {
+            continue;
+        }
+        pixels.push(i);
+    }
+    pixels.sort_unstable();
+    pixels.dedup();
+    pixels.len()
 }
 
 /// How far apart `a` and `b` place the part, as the pick's judge measures
@@ -760,6 +901,51 @@ mod tests {
             assert_eq!(better, 0, "a twin of the answer agrees better: {judged:?}");
             assert!(close(&resolved, &truth, 3.0, 2.0), "from {start:?}: {resolved:?}");
         }
+    }
+
+    #[test]
+    fn the_pixels_a_small_boss_covers_tell_a_pose_from_its_twin() {
+        // A plate with a 4 mm boss near one corner, boss side up: its half
+        // turn about the normal fits all but the boss, so the whole-surface
+        // judge calls the two a coin toss; the boss's pixels do not.
+        let mesh = TriMesh::cuboid(mm(-30.0, -20.0, -4.0), mm(30.0, 20.0, 4.0))
+            .merged(&TriMesh::cuboid(mm(20.0, 10.0, 4.0), mm(24.0, 14.0, 7.0)));
+        let mut model = model_of(&mesh);
+        model.symmetries = Default::default();
+        let half_turn = Rigid3::rotation(Vector3::new(0.0, 0.0, std::f64::consts::PI));
+        model.near_symmetries = vec![half_turn];
+        let truth = Rigid3::from_parts(
+            Translation3::new(0.005, -0.004, 0.4),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI + 0.15, -0.1, 0.3),
+        );
+        let (df, _) = render(&[(&mesh, truth)]);
+        let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        let twin = truth * half_turn;
+
+        let ev = twin_evidence(&df, &points, &model, &truth, &twin, &PipelineParams::default());
+        assert!(ev.for_pose >= 40 && ev.for_twin <= ev.for_pose / 10, "{ev:?}");
+        let back = twin_evidence(&df, &points, &model, &twin, &truth, &PipelineParams::default());
+        assert_eq!((back.for_pose, back.for_twin), (ev.for_twin, ev.for_pose), "the same pixels, the other way round");
+
+        let mut margin_alone = PipelineParams::default();
+        margin_alone.twins.evidence_min = 0;
+        assert!(twin_ambiguous(&df, &points, &model, &truth, &margin_alone), "the whole surface cannot tell");
+        let params = PipelineParams::default();
+        assert!(params.twins.evidence_min > 0 && params.twins.pick_evidence_ratio >= 1.0);
+        assert!(!twin_ambiguous(&df, &points, &model, &truth, &params), "the boss's pixels can: {ev:?}");
+        // The twin is not sent: its rival, the truth, has the pixels; and
+        // judged as a registration's answer it turns back onto the truth.
+        assert!(twin_ambiguous(&df, &points, &model, &twin, &params));
+        assert!(close(&resolve_near_symmetry(&df, &points, &model, twin, &params), &truth, 3.0, 2.0));
+        assert!(close(&resolve_near_symmetry(&df, &points, &model, truth, &params), &truth, 3.0, 2.0));
+        // A frame without the boss: both claim a boss the camera sees
+        // through, one at each corner, and neither wins.
+        let flat = TriMesh::cuboid(mm(-30.0, -20.0, -4.0), mm(30.0, 20.0, 4.0));
+        let (plain, _) = render(&[(&flat, truth)]);
+        let plain_points: Vec<Point3<f64>> = (0..plain.depth_m().len()).filter_map(|i| plain.point_at(i)).collect();
+        let none = twin_evidence(&plain, &plain_points, &model, &truth, &twin, &params);
+        assert!(!none.favours_pose(params.twins.evidence_min, params.twins.pick_evidence_ratio), "{none:?}");
+        assert!(twin_ambiguous(&plain, &plain_points, &model, &truth, &params));
     }
 
     /// A backend that always answers `pose`, with every point an inlier.
