@@ -15,7 +15,7 @@
 use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
-use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing};
+use zerobp_core::frame::verify::{facing_pixel, suppress_duplicates, verify_pose, verify_pose_facing};
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
@@ -225,22 +225,11 @@ fn seen_through(
     apart: f64,
     min_facing_cos: f64,
 ) -> usize {
-    let k = &df.intrinsics;
     let b_from_a = b.inverse() * a;
-    let mut pixels: Vec<u32> = Vec::new();
+    let mut pixels: Vec<usize> = Vec::new();
     for (p, n) in model.dense_points.iter().zip(&model.dense_normals) {
-        let pc = a * p;
-        let facing = -(a.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
-        if facing <= min_facing_cos.max(0.0) {
-            continue;
-        }
-        let Some(px) = k.project(&pc) else { continue };
-        let (u, v) = (px.x.round(), px.y.round());
-        if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
-            continue;
-        }
-        let i = v as u32 * k.width + u as u32;
-        let z = df.depth_at(i as usize) as f64;
+        let Some((i, pc)) = facing_pixel(df, a, p, n, min_facing_cos) else { continue };
+        let z = df.depth_at(i) as f64;
         if z <= 0.0 || z - pc.z <= tol || dense_has_within(model, &(b_from_a * p), apart) {
             continue;
         }

@@ -50,20 +50,10 @@ pub fn verify_pose_facing(
     tolerance_m: f64,
     min_facing_cos: f64,
 ) -> Verification {
-    let k = &frame.intrinsics;
     let (mut visible, mut agree, mut violations) = (0usize, 0usize, 0usize);
     for (p, n) in model_points.iter().zip(model_normals) {
-        let pc = camera_from_model * p;
-        let facing = -(camera_from_model.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
-        if facing <= min_facing_cos.max(0.0) {
-            continue;
-        }
-        let Some(px) = k.project(&pc) else { continue };
-        let (u, v) = (px.x.round(), px.y.round());
-        if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
-            continue;
-        }
-        let z = frame.depth_at((v as u32 * k.width + u as u32) as usize) as f64;
+        let Some((i, pc)) = facing_pixel(frame, camera_from_model, p, n, min_facing_cos) else { continue };
+        let z = frame.depth_at(i) as f64;
         if z <= 0.0 {
             continue;
         }
@@ -78,6 +68,32 @@ pub fn verify_pose_facing(
     let score =
         if visible == 0 { 0.0 } else { ((agree as f64 - 2.0 * violations as f64) / visible as f64).clamp(0.0, 1.0) };
     Verification { score, visible, agree, violations }
+}
+
+/// Where model point `p` (normal `n`) lands in `frame` under
+/// `camera_from_model`: its pixel index and camera-frame position, when it
+/// faces the camera within acos(`min_facing_cos`) of the viewing ray and
+/// projects inside the image.
+#[inline]
+pub fn facing_pixel(
+    frame: &DepthFrame,
+    camera_from_model: &Rigid3,
+    p: &Point3<f64>,
+    n: &Vector3<f64>,
+    min_facing_cos: f64,
+) -> Option<(usize, Point3<f64>)> {
+    let k = &frame.intrinsics;
+    let pc = camera_from_model * p;
+    let facing = -(camera_from_model.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
+    if facing <= min_facing_cos.max(0.0) {
+        return None;
+    }
+    let px = k.project(&pc)?;
+    let (u, v) = (px.x.round(), px.y.round());
+    if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
+        return None;
+    }
+    Some(((v as u32 * k.width + u as u32) as usize, pc))
 }
 
 /// Indices of poses to keep: by descending score, a pose is dropped when
