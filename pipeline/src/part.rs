@@ -205,7 +205,7 @@ impl PartModel {
             registrar: Box::new(fpfh.clone()),
             tree,
             dense_tree: KdTree3::new(part.samples),
-            dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)),
+            dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)).with_band(),
             dense_points: part.samples.to_vec(),
             dense_normals: part.normals.to_vec(),
             near_symmetries,

@@ -62,7 +62,9 @@ impl KdTree3 {
 
     /// Bytes held by the nearest grid (0 without one).
     pub fn nearest_grid_bytes(&self) -> usize {
-        self.grid.as_ref().map_or(0, |g| 4 * (g.starts.len() + g.candidates.len()) + 24 * g.points.len())
+        self.grid
+            .as_ref()
+            .map_or(0, |g| 4 * (g.starts.len() + g.candidates.len() + g.reach.len()) + 24 * g.points.len())
     }
 
     /// The closest indexed point when it lies within `max_m` (inclusive) of
@@ -152,7 +154,10 @@ fn cell_index(dims: [usize; 3], c: [usize; 3]) -> usize {
 /// the cell's half diagonal: the nearest of any query in the cell is no
 /// farther than d₀ + h from the query), and none where even the nearest
 /// point is beyond the margin from all of the cell. A query scans its
-/// cell's list, a few dozen points, instead of descending a tree.
+/// cell's list, a few dozen points, instead of descending a tree — nearest
+/// the centre first, and stops where the rest lie farther from the centre
+/// than the best so far plus the query's own distance from it (the
+/// triangle inequality: none of them can be nearer).
 #[derive(Clone)]
 struct NearestGrid {
     margin: f64,
@@ -162,7 +167,10 @@ struct NearestGrid {
     /// Per cell (x fastest), the start of its candidates in `candidates`;
     /// one more entry closes the last cell.
     starts: Vec<u32>,
+    /// Per cell by distance from its centre, then by index.
     candidates: Vec<u32>,
+    /// Each candidate's distance from its cell's centre, rounded down.
+    reach: Vec<f32>,
     points: Vec<[f64; 3]>,
 }
 
@@ -184,6 +192,7 @@ impl NearestGrid {
         let h = 0.5 * cell * 3f64.sqrt();
         let mut starts = Vec::with_capacity(dims[0] * dims[1] * dims[2] + 1);
         let mut candidates: Vec<u32> = Vec::new();
+        let mut reach: Vec<f32> = Vec::new();
         starts.push(0);
         for k in 0..dims[2] {
             for j in 0..dims[1] {
@@ -197,17 +206,23 @@ impl NearestGrid {
                     if d0 - h <= margin {
                         // A hair wider than d₀ + 2h against rounding.
                         let r = (d0 + 2.0 * h) * (1.0 + 1e-9) + 1e-12;
-                        let mut near: Vec<u32> =
-                            tree.within_unordered(&c, r).into_iter().map(|n| n.index as u32).collect();
-                        near.sort_unstable();
-                        candidates.extend(near);
+                        let mut near: Vec<(f64, u32)> = tree
+                            .within_unordered(&c, r)
+                            .into_iter()
+                            .map(|n| ((points[n.index] - c).norm(), n.index as u32))
+                            .collect();
+                        near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                        candidates.extend(near.iter().map(|n| n.1));
+                        // f32 rounds by less than 1e-7 of the distance:
+                        // shrunk by 1e-6 first, never above it.
+                        reach.extend(near.iter().map(|n| (n.0 * (1.0 - 1e-6)) as f32));
                     }
                     starts.push(u32::try_from(candidates.len()).ok()?);
                 }
             }
         }
         let points = points.iter().map(|p| [p.x, p.y, p.z]).collect();
-        Some(Self { margin, origin, cell, dims, starts, candidates, points })
+        Some(Self { margin, origin, cell, dims, starts, candidates, reach, points })
     }
 
     fn nearest_within(&self, q: &Point3<f64>, max_m: f64) -> Option<Neighbour> {
@@ -222,12 +237,25 @@ impl NearestGrid {
         }
         let c = cell_index(self.dims, idx);
         let (s, e) = (self.starts[c] as usize, self.starts[c + 1] as usize);
+        let centre: [f64; 3] = std::array::from_fn(|a| self.origin[a] + (idx[a] as f64 + 0.5) * self.cell);
+        let off = ((q.x - centre[0]).powi(2) + (q.y - centre[1]).powi(2) + (q.z - centre[2]).powi(2)).sqrt();
         let mut best: Option<(f64, u32)> = None;
-        for &i in &self.candidates[s..e] {
+        for (&i, &reach) in self.candidates[s..e].iter().zip(&self.reach[s..e]) {
+            if let Some((b, _)) = best {
+                // This one and the rest are at least `lower` from q; with
+                // a margin far above rounding, strictly farther than the
+                // best, so no tie is skipped either.
+                let lower = reach as f64 - off;
+                if lower > 0.0 && lower * lower > b * (1.0 + 1e-6) {
+                    break;
+                }
+            }
             let p = &self.points[i as usize];
             let (dx, dy, dz) = (p[0] - q.x, p[1] - q.y, p[2] - q.z);
             let d2 = dx * dx + dy * dy + dz * dz;
-            if best.is_none_or(|(b, _)| d2 < b) {
+            // The nearest, the lowest index among equals (the tree's and
+            // the index order's answer).
+            if best.is_none_or(|(b, bi)| d2 < b || (d2 == b && i < bi)) {
                 best = Some((d2, i));
             }
         }
@@ -254,6 +282,91 @@ pub struct RadiusGrid {
     /// entry closes the last cell.
     starts: Vec<u32>,
     points: Vec<[f64; 3]>,
+    /// Voxels that answer without a distance ([`Self::with_band`]).
+    band: Option<Band>,
+}
+
+/// The states of a [`Band`] voxel.
+const BAND_NONE: u8 = 0;
+const BAND_MIXED: u8 = 1;
+const BAND_ALL: u8 = 2;
+
+/// Voxels finer than the radius, each knowing whether every point inside
+/// it has an indexed point within the radius (`BAND_ALL`: one lies within
+/// the radius less the voxel's half diagonal of its centre), none has
+/// (`BAND_NONE`: none within the radius plus the half diagonal), or it
+/// depends on where (`BAND_MIXED`: the cells answer). Both shortcuts hold
+/// by the triangle inequality with a margin of 1 % of the radius, far
+/// above rounding, so the answers are the cells' own.
+#[derive(Clone)]
+struct Band {
+    origin: [f64; 3],
+    voxel: f64,
+    dims: [usize; 3],
+    states: Vec<u8>,
+}
+
+impl Band {
+    /// At most this many voxels (a byte each); coarser voxels beyond it
+    /// answer fewer queries alone, never differently.
+    const MAX_VOXELS: f64 = 4.0e6;
+
+    fn new(points: &[[f64; 3]], lo: [f64; 3], hi: [f64; 3], radius: f64) -> Self {
+        let margin = 0.01 * radius;
+        // Half the radius wide, unless the box would need too many.
+        let pad_for = |voxel: f64| radius + 0.5 * voxel * 3f64.sqrt() + margin + voxel;
+        let volume = |voxel: f64| (0..3).map(|a| hi[a] - lo[a] + 2.0 * pad_for(voxel)).product::<f64>();
+        let mut voxel = 0.5 * radius;
+        while volume(voxel) / voxel.powi(3) > Self::MAX_VOXELS {
+            voxel *= 1.25;
+        }
+        let half_diagonal = 0.5 * voxel * 3f64.sqrt();
+        let (inner, outer) = (radius - half_diagonal - margin, radius + half_diagonal + margin);
+        let pad = pad_for(voxel);
+        let origin = [0, 1, 2].map(|a| lo[a] - pad);
+        let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a] + 2.0 * pad) / voxel).ceil() as usize);
+        let mut states = vec![BAND_NONE; dims[0] * dims[1] * dims[2]];
+        for p in points {
+            // The voxels whose centres lie within `outer` of p.
+            let range = [0, 1, 2].map(|a| {
+                let first = ((p[a] - origin[a] - outer) / voxel - 0.5).floor().max(0.0) as usize;
+                let last = (((p[a] - origin[a] + outer) / voxel - 0.5).ceil() as usize).min(dims[a] - 1);
+                first..=last
+            });
+            for z in range[2].clone() {
+                let dz = origin[2] + (z as f64 + 0.5) * voxel - p[2];
+                for y in range[1].clone() {
+                    let dy = origin[1] + (y as f64 + 0.5) * voxel - p[1];
+                    for x in range[0].clone() {
+                        let dx = origin[0] + (x as f64 + 0.5) * voxel - p[0];
+                        let d = (dx * dx + dy * dy + dz * dz).sqrt();
+                        let state = &mut states[cell_index(dims, [x, y, z])];
+                        if d <= inner {
+                            *state = BAND_ALL;
+                        } else if d <= outer && *state == BAND_NONE {
+                            *state = BAND_MIXED;
+                        }
+                    }
+                }
+            }
+        }
+        Self { origin, voxel, dims, states }
+    }
+
+    /// The state of the voxel holding `q`; `BAND_NONE` outside the box
+    /// (farther than the radius from every point) and for a non-finite `q`.
+    fn state(&self, q: &Point3<f64>) -> u8 {
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let rel = ((q[a] - self.origin[a]) / self.voxel).floor();
+            // NaN fails both tests.
+            if !(rel >= 0.0 && rel < self.dims[a] as f64) {
+                return BAND_NONE;
+            }
+            c[a] = rel as usize;
+        }
+        self.states[cell_index(self.dims, c)]
+    }
 }
 
 impl std::fmt::Debug for RadiusGrid {
@@ -262,6 +375,7 @@ impl std::fmt::Debug for RadiusGrid {
             .field("radius", &self.radius)
             .field("points", &self.points.len())
             .field("dims", &self.dims)
+            .field("band", &self.band.as_ref().map(|b| b.dims))
             .finish()
     }
 }
@@ -275,7 +389,8 @@ impl RadiusGrid {
     /// finite and positive; otherwise, or with no points, every query
     /// answers no).
     pub fn new(points: &[Point3<f64>], radius: f64) -> Self {
-        let empty = Self { radius, origin: [0.0; 3], cell: 1.0, dims: [0; 3], starts: vec![0], points: Vec::new() };
+        let empty =
+            Self { radius, origin: [0.0; 3], cell: 1.0, dims: [0; 3], starts: vec![0], points: Vec::new(), band: None };
         if points.is_empty() || !(radius.is_finite() && radius > 0.0) {
             return empty;
         }
@@ -286,7 +401,7 @@ impl RadiusGrid {
         // two cells per axis a query looks at.
         let cell = (2.0 * radius * (1.0 + 1e-6)).max(extent / Self::MAX_CELLS_PER_AXIS);
         let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
-        let mut grid = Self { radius, origin: lo, cell, dims, starts: Vec::new(), points: Vec::new() };
+        let mut grid = Self { radius, origin: lo, cell, dims, starts: Vec::new(), points: Vec::new(), band: None };
         let keys: Vec<usize> = points
             .iter()
             .map(|p| {
@@ -317,6 +432,27 @@ impl RadiusGrid {
         cell_index(self.dims, c)
     }
 
+    /// The same grid with voxels half the radius wide (at most a few
+    /// million, a byte each) that answer most queries without a distance:
+    /// those well inside the radius of a point, and those well outside it
+    /// ([`Band`]). The answers do not change. Worth its build (tens of
+    /// milliseconds for 20 k points) for a grid queried millions of times,
+    /// as a model's dense samples are.
+    pub fn with_band(mut self) -> Self {
+        if self.points.is_empty() {
+            return self;
+        }
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in &self.points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        self.band = Some(Band::new(&self.points, lo, hi, self.radius));
+        self
+    }
+
     /// The radius the grid answers for.
     pub fn radius(&self) -> f64 {
         self.radius
@@ -327,6 +463,13 @@ impl RadiusGrid {
     pub fn has_within(&self, query: &Point3<f64>) -> bool {
         if self.points.is_empty() {
             return false;
+        }
+        if let Some(band) = &self.band {
+            match band.state(query) {
+                BAND_ALL => return true,
+                BAND_NONE => return false,
+                _ => {}
+            }
         }
         // Per axis the query's cell and the neighbour on the side of the
         // cell its ball reaches into.
@@ -468,11 +611,13 @@ mod tests {
         let mut r = SplitMix64::new(4);
         for radius in [0.004, 0.02, 0.05, 0.3] {
             let grid = RadiusGrid::new(&pts, radius);
+            let banded = grid.clone().with_band();
             assert_eq!(grid.radius(), radius);
             // Queries on, near and far outside the cloud.
             for q in cloud(400, 5) {
                 let q = Point3::new(1.6 * q.x - 0.3, 1.6 * q.y - 0.3, 1.6 * q.z - 0.3);
                 assert_eq!(grid.has_within(&q), tree.has_within(&q, radius), "{q:?} r {radius}");
+                assert_eq!(banded.has_within(&q), tree.has_within(&q, radius), "banded {q:?} r {radius}");
             }
             for p in pts.iter().step_by(7) {
                 // Points at nearly the radius from an indexed one.
@@ -480,6 +625,7 @@ mod tests {
                 for f in [0.999, 1.0, 1.001] {
                     let q = p + d * radius * f;
                     assert_eq!(grid.has_within(&q), tree.has_within(&q, radius), "{q:?} r {radius}");
+                    assert_eq!(banded.has_within(&q), tree.has_within(&q, radius), "banded {q:?} r {radius}");
                 }
             }
             let pose = Rigid3::new(nalgebra::Vector3::new(0.01, 0.0, -0.02), nalgebra::Vector3::new(0.1, 0.2, 0.0));
@@ -491,6 +637,35 @@ mod tests {
         assert!(!RadiusGrid::new(&[], 0.1).has_within(&Point3::origin()));
         assert!(!RadiusGrid::new(&pts, 0.0).has_within(&pts[0]));
         assert!(!RadiusGrid::new(&pts, 0.1).has_within(&Point3::new(f64::NAN, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn the_band_answers_most_queries_alone_and_never_differently() {
+        // A part's dense samples: a thin slab, queried on, near and off it.
+        let pts: Vec<Point3<f64>> =
+            cloud(20_000, 8).into_iter().map(|p| Point3::new(p.x, 0.5 * p.y, 0.002 * p.z)).collect();
+        let radius = 0.01;
+        let tree = KdTree3::new(&pts);
+        let grid = RadiusGrid::new(&pts, radius).with_band();
+        let band = grid.band.as_ref().expect("a band is built");
+        let mut r = SplitMix64::new(9);
+        let (mut alone, mut all) = (0, 0);
+        for q in cloud(20_000, 10) {
+            // Within a few radii of the slab, and across its edges.
+            let z = 0.001 + (r.next_f64() - 0.5) * 6.0 * radius;
+            let q = Point3::new(1.2 * q.x - 0.1, 0.6 * q.y - 0.05, z);
+            assert_eq!(grid.has_within(&q), tree.has_within(&q, radius), "{q:?}");
+            alone += usize::from(band.state(&q) != BAND_MIXED);
+            all += 1;
+        }
+        assert!(alone * 10 > all * 6, "the band answers {alone} of {all} alone");
+        // A band too fine for its cap grows its voxels, still exact.
+        let wide = RadiusGrid::new(&[Point3::origin(), Point3::new(50.0, 50.0, 50.0)], 0.01).with_band();
+        let b = wide.band.as_ref().expect("a band is built");
+        assert!((b.dims.iter().product::<usize>() as f64) <= Band::MAX_VOXELS);
+        assert!(wide.has_within(&Point3::new(0.009, 0.0, 0.0)) && !wide.has_within(&Point3::new(0.011, 0.0, 0.0)));
+        assert!(!grid.has_within(&Point3::new(f64::NAN, 0.0, 0.0)));
+        assert!(!RadiusGrid::new(&[], 0.1).with_band().has_within(&Point3::origin()));
     }
 
     #[test]
