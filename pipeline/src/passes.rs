@@ -12,10 +12,12 @@
 //! registered. A third pass does without the segments: balls at the top of
 //! what no believable pose explains ([`seed_crops`]) are registered too.
 
+use std::cell::OnceCell;
+
 use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
-use zerobp_core::frame::verify::{facing_pixel, suppress_duplicates, verify_pose, verify_pose_facing};
+use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing_noting};
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
@@ -64,13 +66,21 @@ pub fn resolve_near_symmetry(
     params: &PipelineParams,
 ) -> Rigid3 {
     let mut pose = pose;
+    // The evidence's placement of each judged pose, made when first
+    // compared; a round's winner is the next round's first.
+    let mut carried: Option<EvidenceSide> = None;
     for _ in 0..params.twins.resolve_rounds.max(1) {
         let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
+        let mut sides: Vec<OnceCell<EvidenceSide>> = judged.iter().map(|_| OnceCell::new()).collect();
+        if let Some(side) = carried.take() {
+            sides[0] = OnceCell::from(side);
+        }
+        let side = |m: usize| sides[m].get_or_init(|| EvidenceSide::of(points, model, &judged[m], params));
         // The first of the best: a twin replaces the pose only by agreeing
         // strictly better.
         let mut best = 0;
         for (k, t) in judged.iter().enumerate().skip(1) {
-            if t.1 > judged[best].1 {
+            if t.agreement > judged[best].agreement {
                 best = k;
             }
         }
@@ -79,13 +89,16 @@ pub fn resolve_near_symmetry(
         // that tell two apart decide.
         let margin = params.twins.resolve_evidence_margin;
         if margin > 0.0 {
-            let floor = (1.0 - margin) * judged[best].1;
+            let floor = (1.0 - margin) * judged[best].agreement;
             let distinct = params.twins.pick_distinct_frac * model.diameter_m;
             for k in 0..judged.len() {
-                if k == best || judged[k].1 < floor || pose_distance(model, &judged[best].0, &judged[k].0) < distinct {
+                if k == best
+                    || judged[k].agreement < floor
+                    || pose_distance(model, &judged[best].pose, &judged[k].pose) < distinct
+                {
                     continue;
                 }
-                let ev = twin_evidence(df, points, model, &judged[best].0, &judged[k].0, params);
+                let ev = side(best).against(side(k), points, model, params);
                 if ev.swapped().favours_pose(params.twins.evidence_min, params.twins.resolve_evidence_ratio) {
                     best = k;
                 }
@@ -94,7 +107,8 @@ pub fn resolve_near_symmetry(
         if best == 0 {
             break;
         }
-        pose = judged[best].0;
+        pose = judged[best].pose;
+        carried = sides.swap_remove(best).into_inner();
     }
     pose
 }
@@ -120,17 +134,19 @@ pub fn twin_ambiguous(
         return false;
     }
     let Some(judged) = judge_twins(df, points, model, pose, params) else { return false };
-    let own = judged[0].1;
+    let own = judged[0].agreement;
     let distinct = tw.pick_distinct_frac * model.diameter_m;
+    let mut placed: Option<EvidenceSide> = None;
     judged[1..]
         .iter()
-        .filter(|t| if own > 0.0 { t.1 / own >= 1.0 - tw.pick_margin } else { t.1 > 0.0 })
-        .filter(|t| pose_distance(model, pose, &t.0) >= distinct)
+        .filter(|t| if own > 0.0 { t.agreement / own >= 1.0 - tw.pick_margin } else { t.agreement > 0.0 })
+        .filter(|t| pose_distance(model, pose, &t.pose) >= distinct)
         .any(|t| {
-            let ev = twin_evidence(df, points, model, pose, &t.0, params);
+            let side = placed.get_or_insert_with(|| EvidenceSide::of(points, model, &judged[0], params));
+            let ev = side.against(&EvidenceSide::of(points, model, t, params), points, model, params);
             let told_apart = ev.favours_pose(tw.evidence_min, tw.pick_evidence_ratio);
             tracing::debug!(
-                agreement = t.1 / own.max(f64::MIN_POSITIVE),
+                agreement = t.agreement / own.max(f64::MIN_POSITIVE),
                 for_pose = ev.for_pose,
                 for_twin = ev.for_twin,
                 told_apart,
@@ -183,23 +199,78 @@ pub fn twin_evidence(
     twin: &Rigid3,
     params: &PipelineParams,
 ) -> TwinEvidence {
-    let tw = &params.twins;
-    let fine = tw.judge_tol_m(model.diameter_m);
-    let apart = tw.evidence_apart * fine;
-    let (pose_inv, twin_inv) = (pose.inverse(), twin.inverse());
-    let near = |m: &Rigid3, q: &Point3<f64>, r: f64| dense_has_within(model, &(m * q), r);
-    let mut ev = TwinEvidence::default();
-    for q in points {
-        let (on_pose, on_twin) = (near(&pose_inv, q, fine), near(&twin_inv, q, fine));
-        if on_pose && !on_twin && !near(&twin_inv, q, apart) {
-            ev.for_pose += 1;
-        } else if on_twin && !on_pose && !near(&pose_inv, q, apart) {
-            ev.for_twin += 1;
-        }
+    let place = |p: &Rigid3| EvidenceSide::of(points, model, &Judged::new(df, &[], model, p, params), params);
+    place(pose).against(&place(twin), points, model, params)
+}
+
+/// What one pose places on one frame, the part of [`TwinEvidence`] that
+/// does not depend on the twin it is compared with: which measured points
+/// lie on its dense surface, and which of its camera-facing dense samples
+/// have the depth measured behind them. A pose judged against several twins
+/// is placed once.
+struct EvidenceSide {
+    pose: Rigid3,
+    inverse: Rigid3,
+    /// Per measured point: a dense sample within the judge's tolerance.
+    on: Vec<bool>,
+    /// (dense sample, pixel) of the camera-facing samples (within
+    /// acos(`twins.judge_min_facing_cos`) of the viewing ray) with the
+    /// depth measured more than the tolerance behind them.
+    behind: Vec<(usize, usize)>,
+}
+
+impl EvidenceSide {
+    /// Places a judged pose: its seen-through samples are the judge's
+    /// violations.
+    fn of(points: &[Point3<f64>], model: &PartModel, judged: &Judged, params: &PipelineParams) -> Self {
+        let fine = params.twins.judge_tol_m(model.diameter_m);
+        let inverse = judged.pose.inverse();
+        let on = points.iter().map(|q| dense_has_within(model, &(inverse * q), fine)).collect();
+        EvidenceSide { pose: judged.pose, inverse, on, behind: judged.seen_through.clone() }
     }
-    ev.for_twin += seen_through(df, model, pose, twin, fine, apart, tw.judge_min_facing_cos);
-    ev.for_pose += seen_through(df, model, twin, pose, fine, apart, tw.judge_min_facing_cos);
-    ev
+
+    /// The evidence for this pose against `twin` (placed on the same
+    /// `points`).
+    fn against(
+        &self,
+        twin: &EvidenceSide,
+        points: &[Point3<f64>],
+        model: &PartModel,
+        params: &PipelineParams,
+    ) -> TwinEvidence {
+        let fine = params.twins.judge_tol_m(model.diameter_m);
+        let apart = params.twins.evidence_apart * fine;
+        // Off within `apart`: at the tolerance itself, the test already made.
+        let off = |side: &EvidenceSide, k: usize, q: &Point3<f64>| {
+            !side.on[k] && (apart == fine || !dense_has_within(model, &(side.inverse * q), apart))
+        };
+        let mut ev = TwinEvidence::default();
+        for (k, q) in points.iter().enumerate() {
+            if self.on[k] && off(twin, k, q) {
+                ev.for_pose += 1;
+            } else if twin.on[k] && !self.on[k] && off(self, k, q) {
+                ev.for_twin += 1;
+            }
+        }
+        ev.for_twin += self.seen_through_unless(twin, model, apart);
+        ev.for_pose += twin.seen_through_unless(self, model, apart);
+        ev
+    }
+
+    /// The pixels where this pose places camera-facing surface with the
+    /// depth measured behind it, and `other` has no surface within `apart`.
+    fn seen_through_unless(&self, other: &EvidenceSide, model: &PartModel, apart: f64) -> usize {
+        let other_from_self = other.inverse * self.pose;
+        let mut pixels: Vec<usize> = self
+            .behind
+            .iter()
+            .filter(|&&(j, _)| !dense_has_within(model, &(other_from_self * model.dense_points[j]), apart))
+            .map(|&(_, i)| i)
+            .collect();
+        pixels.sort_unstable();
+        pixels.dedup();
+        pixels.len()
+    }
 }
 
 /// Whether a dense sample lies within `radius` of `q` (model frame): the
@@ -211,33 +282,6 @@ fn dense_has_within(model: &PartModel, q: &Point3<f64>, radius: f64) -> bool {
     } else {
         model.dense_tree.has_within(q, radius)
     }
-}
-
-/// The pixels where `a` places camera-facing surface (within
-/// acos(`min_facing_cos`) of the viewing ray) that `b` has no surface within
-/// `apart` of, and the depth is measured more than `tol` behind it.
-fn seen_through(
-    df: &DepthFrame,
-    model: &PartModel,
-    a: &Rigid3,
-    b: &Rigid3,
-    tol: f64,
-    apart: f64,
-    min_facing_cos: f64,
-) -> usize {
-    let b_from_a = b.inverse() * a;
-    let mut pixels: Vec<usize> = Vec::new();
-    for (p, n) in model.dense_points.iter().zip(&model.dense_normals) {
-        let Some((i, pc)) = facing_pixel(df, a, p, n, min_facing_cos) else { continue };
-        let z = df.depth_at(i) as f64;
-        if z <= 0.0 || z - pc.z <= tol || dense_has_within(model, &(b_from_a * p), apart) {
-            continue;
-        }
-        pixels.push(i);
-    }
-    pixels.sort_unstable();
-    pixels.dedup();
-    pixels.len()
 }
 
 /// How far apart `a` and `b` place the part, as the pick's judge measures
@@ -254,6 +298,41 @@ pub fn pose_distance(model: &PartModel, a: &Rigid3, b: &Rigid3) -> f64 {
     }
 }
 
+/// A pose as the twin judge saw it.
+#[derive(Debug, Clone, PartialEq)]
+struct Judged {
+    pose: Rigid3,
+    /// The camera-facing dense surface on the depth, times the share of the
+    /// probe points on the dense surface.
+    agreement: f64,
+    /// (dense sample, pixel) of the camera-facing dense samples with the
+    /// depth measured more than the judge's tolerance behind them (the
+    /// verification's violations).
+    seen_through: Vec<(usize, usize)>,
+}
+
+impl Judged {
+    /// Judges `pose` with `probe` (measured points, camera frame; empty:
+    /// agreement 0).
+    fn new(df: &DepthFrame, probe: &[Point3<f64>], model: &PartModel, pose: &Rigid3, params: &PipelineParams) -> Self {
+        let tw = &params.twins;
+        let fine = tw.judge_tol_m(model.diameter_m);
+        let on_dense = model.dense_grid.count_within_or_tree(&model.dense_tree, probe, &pose.inverse(), fine);
+        let on_model = on_dense as f64 / probe.len().max(1) as f64;
+        let mut seen_through = Vec::new();
+        let v = verify_pose_facing_noting(
+            df,
+            &model.dense_points,
+            &model.dense_normals,
+            pose,
+            fine,
+            tw.judge_min_facing_cos,
+            &mut seen_through,
+        );
+        Judged { pose: *pose, agreement: v.score * on_model, seen_through }
+    }
+}
+
 /// `pose` and its near-symmetric twins, each settled by ICP on `points`,
 /// with their agreement with the frame at the dense samples' resolution;
 /// `pose` first, then the twins that did not settle back onto it. `None`
@@ -264,12 +343,11 @@ fn judge_twins(
     model: &PartModel,
     pose: &Rigid3,
     params: &PipelineParams,
-) -> Option<Vec<(Rigid3, f64)>> {
+) -> Option<Vec<Judged>> {
     if model.near_symmetries.is_empty() {
         return None;
     }
     let tw = &params.twins;
-    let fine = tw.judge_tol_m(model.diameter_m);
     // Both ways: the model surface the camera resolves (within 70° of the
     // viewing ray) must lie on the measured depth or behind an occluder, and
     // the segment's own points must lie on the model. The first alone cannot
@@ -277,12 +355,7 @@ fn judge_twins(
     // looks like an occluder.
     let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
     let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
-    let score = |p: &Rigid3| {
-        let on_dense = model.dense_grid.count_within_or_tree(&model.dense_tree, &probe, &p.inverse(), fine);
-        let on_model = on_dense as f64 / probe.len().max(1) as f64;
-        let v = verify_pose_facing(df, &model.dense_points, &model.dense_normals, p, fine, tw.judge_min_facing_cos);
-        v.score * on_model
-    };
+    let score = |p: &Rigid3| Judged::new(df, &probe, model, p, params);
     let target = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree).ok()?;
     // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
     // against 0.484 AR on the dev suite) at 45 % of the ICP time.
@@ -291,7 +364,7 @@ fn judge_twins(
         max_correspondence_m: tw.icp_correspondence_frac * model.diameter_m,
         ..IcpParams::for_diameter(model.diameter_m)
     };
-    let mut judged = vec![(*pose, score(pose))];
+    let mut judged = vec![score(pose)];
     for s in &model.near_symmetries {
         let twin = pose * s;
         let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
@@ -302,7 +375,7 @@ fn judge_twins(
         if same_instance(&twin, pose, model, params) {
             continue;
         }
-        judged.push((twin, score(&twin)));
+        judged.push(score(&twin));
     }
     Some(judged)
 }
@@ -886,7 +959,7 @@ mod tests {
         for start in starts {
             let resolved = resolve_near_symmetry(&df, &points, &model, start, &params);
             let judged = judge_twins(&df, &points, &model, &resolved, &params).expect("twins");
-            let better = judged[1..].iter().filter(|t| t.1 > judged[0].1).count();
+            let better = judged[1..].iter().filter(|t| t.agreement > judged[0].agreement).count();
             assert_eq!(better, 0, "a twin of the answer agrees better: {judged:?}");
             assert!(close(&resolved, &truth, 3.0, 2.0), "from {start:?}: {resolved:?}");
         }

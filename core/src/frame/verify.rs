@@ -50,8 +50,38 @@ pub fn verify_pose_facing(
     tolerance_m: f64,
     min_facing_cos: f64,
 ) -> Verification {
+    verify_facing_with(frame, model_points, model_normals, camera_from_model, tolerance_m, min_facing_cos, |_, _| {})
+}
+
+/// [`verify_pose_facing`] that also notes where the camera sees through
+/// the pose: the (model point, pixel) of each violation, in model-point
+/// order, into `seen_through` (cleared first).
+pub fn verify_pose_facing_noting(
+    frame: &DepthFrame,
+    model_points: &[Point3<f64>],
+    model_normals: &[Vector3<f64>],
+    camera_from_model: &Rigid3,
+    tolerance_m: f64,
+    min_facing_cos: f64,
+    seen_through: &mut Vec<(usize, usize)>,
+) -> Verification {
+    seen_through.clear();
+    verify_facing_with(frame, model_points, model_normals, camera_from_model, tolerance_m, min_facing_cos, |j, i| {
+        seen_through.push((j, i))
+    })
+}
+
+fn verify_facing_with(
+    frame: &DepthFrame,
+    model_points: &[Point3<f64>],
+    model_normals: &[Vector3<f64>],
+    camera_from_model: &Rigid3,
+    tolerance_m: f64,
+    min_facing_cos: f64,
+    mut on_violation: impl FnMut(usize, usize),
+) -> Verification {
     let (mut visible, mut agree, mut violations) = (0usize, 0usize, 0usize);
-    for (p, n) in model_points.iter().zip(model_normals) {
+    for (j, (p, n)) in model_points.iter().zip(model_normals).enumerate() {
         let Some((i, pc)) = facing_pixel(frame, camera_from_model, p, n, min_facing_cos) else { continue };
         let z = frame.depth_at(i) as f64;
         if z <= 0.0 {
@@ -63,6 +93,7 @@ pub fn verify_pose_facing(
             agree += 1;
         } else if dz > tolerance_m {
             violations += 1;
+            on_violation(j, i);
         }
     }
     let score =
