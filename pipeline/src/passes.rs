@@ -17,7 +17,7 @@ use std::cell::OnceCell;
 use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
-use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing_noting};
+use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing_each};
 use zerobp_core::geometry::spatial::KdTree3;
 use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
@@ -66,15 +66,11 @@ pub fn resolve_near_symmetry(
     params: &PipelineParams,
 ) -> Rigid3 {
     let mut pose = pose;
-    // The evidence's placement of each judged pose, made when first
-    // compared; a round's winner is the next round's first.
-    let mut carried: Option<EvidenceSide> = None;
     for _ in 0..params.twins.resolve_rounds.max(1) {
         let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
-        let mut sides: Vec<OnceCell<EvidenceSide>> = judged.iter().map(|_| OnceCell::new()).collect();
-        if let Some(side) = carried.take() {
-            sides[0] = OnceCell::from(side);
-        }
+        // The evidence's placement of each judged pose, made when first
+        // compared.
+        let sides: Vec<OnceCell<EvidenceSide>> = judged.iter().map(|_| OnceCell::new()).collect();
         let side = |m: usize| sides[m].get_or_init(|| EvidenceSide::of(points, model, &judged[m], params));
         // The first of the best: a twin replaces the pose only by agreeing
         // strictly better.
@@ -108,7 +104,6 @@ pub fn resolve_near_symmetry(
             break;
         }
         pose = judged[best].pose;
-        carried = sides.swap_remove(best).into_inner();
     }
     pose
 }
@@ -320,14 +315,14 @@ impl Judged {
         let on_dense = model.dense_grid.count_within_or_tree(&model.dense_tree, probe, &pose.inverse(), fine);
         let on_model = on_dense as f64 / probe.len().max(1) as f64;
         let mut seen_through = Vec::new();
-        let v = verify_pose_facing_noting(
+        let v = verify_pose_facing_each(
             df,
             &model.dense_points,
             &model.dense_normals,
             pose,
             fine,
             tw.judge_min_facing_cos,
-            &mut seen_through,
+            |j, i| seen_through.push((j, i)),
         );
         Judged { pose: *pose, agreement: v.score * on_model, seen_through }
     }

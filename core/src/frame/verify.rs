@@ -50,28 +50,21 @@ pub fn verify_pose_facing(
     tolerance_m: f64,
     min_facing_cos: f64,
 ) -> Verification {
-    verify_facing_with(frame, model_points, model_normals, camera_from_model, tolerance_m, min_facing_cos, |_, _| {})
+    verify_pose_facing_each(
+        frame,
+        model_points,
+        model_normals,
+        camera_from_model,
+        tolerance_m,
+        min_facing_cos,
+        |_, _| {},
+    )
 }
 
-/// [`verify_pose_facing`] that also notes where the camera sees through
-/// the pose: the (model point, pixel) of each violation, in model-point
-/// order, into `seen_through` (cleared first).
-pub fn verify_pose_facing_noting(
-    frame: &DepthFrame,
-    model_points: &[Point3<f64>],
-    model_normals: &[Vector3<f64>],
-    camera_from_model: &Rigid3,
-    tolerance_m: f64,
-    min_facing_cos: f64,
-    seen_through: &mut Vec<(usize, usize)>,
-) -> Verification {
-    seen_through.clear();
-    verify_facing_with(frame, model_points, model_normals, camera_from_model, tolerance_m, min_facing_cos, |j, i| {
-        seen_through.push((j, i))
-    })
-}
-
-fn verify_facing_with(
+/// [`verify_pose_facing`] that also tells where the camera sees through
+/// the pose: `on_violation(model point, pixel)` for each violation, in
+/// model-point order.
+pub fn verify_pose_facing_each(
     frame: &DepthFrame,
     model_points: &[Point3<f64>],
     model_normals: &[Vector3<f64>],
