@@ -12,6 +12,7 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::frame::depth::DepthFrame;
+use crate::geometry::rounding;
 use crate::geometry::transform::Rigid3;
 
 /// The agreement of one pose with the frame.
@@ -113,7 +114,7 @@ pub fn facing_pixel(
         return None;
     }
     let px = k.project(&pc)?;
-    let (u, v) = (px.x.round(), px.y.round());
+    let (u, v) = (rounding::round(px.x), rounding::round(px.y));
     if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
         return None;
     }

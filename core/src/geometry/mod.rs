@@ -6,6 +6,7 @@ pub mod camera;
 pub mod cloud;
 pub mod mesh;
 pub mod plane;
+pub mod rounding;
 pub mod spatial;
 pub mod symmetry;
 pub mod transform;

@@ -12,6 +12,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Point3;
 
 use crate::geometry::mesh::Aabb;
+use crate::geometry::rounding;
 use crate::geometry::transform::Rigid3;
 
 /// A k-d tree over a fixed set of points; items are indices into that set.
@@ -228,7 +229,9 @@ impl NearestGrid {
     fn nearest_within(&self, q: &Point3<f64>, max_m: f64) -> Option<Neighbour> {
         let mut idx = [0usize; 3];
         for a in 0..3 {
-            let f = ((q[a] - self.origin[a]) / self.cell).floor();
+            // The cell's floor without a call: in range, the cast truncates
+            // a non-negative value, as floor would.
+            let f = (q[a] - self.origin[a]) / self.cell;
             // Outside the grid: farther than the margin from every point.
             if !(f >= 0.0 && f < self.dims[a] as f64) {
                 return None;
@@ -275,6 +278,9 @@ impl NearestGrid {
 #[derive(Clone)]
 pub struct RadiusGrid {
     radius: f64,
+    /// The largest squared distance whose square root is at most `radius`
+    /// ([`sqrt_at_most`]): the inclusive test without a square root.
+    radius_sq: f64,
     origin: [f64; 3],
     cell: f64,
     dims: [usize; 3],
@@ -358,7 +364,8 @@ impl Band {
     fn state(&self, q: &Point3<f64>) -> u8 {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let rel = ((q[a] - self.origin[a]) / self.voxel).floor();
+            // The floor by the cast, as in the nearest grid.
+            let rel = (q[a] - self.origin[a]) / self.voxel;
             // NaN fails both tests.
             if !(rel >= 0.0 && rel < self.dims[a] as f64) {
                 return BAND_NONE;
@@ -389,8 +396,16 @@ impl RadiusGrid {
     /// finite and positive; otherwise, or with no points, every query
     /// answers no).
     pub fn new(points: &[Point3<f64>], radius: f64) -> Self {
-        let empty =
-            Self { radius, origin: [0.0; 3], cell: 1.0, dims: [0; 3], starts: vec![0], points: Vec::new(), band: None };
+        let empty = Self {
+            radius,
+            radius_sq: 0.0,
+            origin: [0.0; 3],
+            cell: 1.0,
+            dims: [0; 3],
+            starts: vec![0],
+            points: Vec::new(),
+            band: None,
+        };
         if points.is_empty() || !(radius.is_finite() && radius > 0.0) {
             return empty;
         }
@@ -401,7 +416,16 @@ impl RadiusGrid {
         // two cells per axis a query looks at.
         let cell = (2.0 * radius * (1.0 + 1e-6)).max(extent / Self::MAX_CELLS_PER_AXIS);
         let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
-        let mut grid = Self { radius, origin: lo, cell, dims, starts: Vec::new(), points: Vec::new(), band: None };
+        let mut grid = Self {
+            radius,
+            radius_sq: sqrt_at_most(radius),
+            origin: lo,
+            cell,
+            dims,
+            starts: Vec::new(),
+            points: Vec::new(),
+            band: None,
+        };
         let keys: Vec<usize> = points
             .iter()
             .map(|p| {
@@ -479,7 +503,7 @@ impl RadiusGrid {
             if !rel.is_finite() {
                 return false;
             }
-            let c = rel.floor();
+            let c = rounding::floor(rel);
             let n = if rel - c < 0.5 { c - 1.0 } else { c + 1.0 };
             span[a] = [c.min(n) as i64, c.max(n) as i64];
         }
@@ -501,7 +525,7 @@ impl RadiusGrid {
                     let cell = &self.points[self.starts[k] as usize..self.starts[k + 1] as usize];
                     if cell.iter().any(|p| {
                         let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
-                        (dx * dx + dy * dy + dz * dz).sqrt() <= self.radius
+                        dx * dx + dy * dy + dz * dz <= self.radius_sq
                     }) {
                         return true;
                     }
@@ -533,6 +557,20 @@ impl RadiusGrid {
             tree.count_within(points, grid_from_points, radius)
         }
     }
+}
+
+/// The largest `x` with `x.sqrt() <= r` (r finite and positive): a
+/// correctly rounded square root never decreases, so `d2 <= sqrt_at_most(r)`
+/// answers `d2.sqrt() <= r` exactly, for every `d2` (NaN fails both).
+fn sqrt_at_most(r: f64) -> f64 {
+    let mut t = r * r;
+    while t > 0.0 && t.sqrt() > r {
+        t = t.next_down();
+    }
+    while t.next_up().sqrt() <= r {
+        t = t.next_up();
+    }
+    t
 }
 
 fn sort_neighbours(v: &mut [Neighbour]) {
@@ -666,6 +704,23 @@ mod tests {
         assert!(wide.has_within(&Point3::new(0.009, 0.0, 0.0)) && !wide.has_within(&Point3::new(0.011, 0.0, 0.0)));
         assert!(!grid.has_within(&Point3::new(f64::NAN, 0.0, 0.0)));
         assert!(!RadiusGrid::new(&[], 0.1).with_band().has_within(&Point3::origin()));
+    }
+
+    #[test]
+    fn the_squared_test_answers_as_the_square_root_does() {
+        let mut r = SplitMix64::new(11);
+        for _ in 0..2000 {
+            let radius = 1e-4 + r.next_f64() * 0.1;
+            let t = sqrt_at_most(radius);
+            assert!(t.sqrt() <= radius && t.next_up().sqrt() > radius, "{radius}");
+            // Squared distances at and around the boundary, a few ulps apart.
+            let mut d2 = (radius * radius).next_down().next_down().next_down();
+            for _ in 0..7 {
+                assert_eq!(d2 <= t, d2.sqrt() <= radius, "{radius} {d2}");
+                d2 = d2.next_up();
+            }
+        }
+        assert_eq!(sqrt_at_most(1e-300), 0.0);
     }
 
     #[test]
