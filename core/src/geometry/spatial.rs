@@ -95,7 +95,8 @@ impl KdTree3 {
 
     /// Whether an indexed point lies within `radius` (inclusive) of `query`.
     pub fn has_within(&self, query: &Point3<f64>, radius: f64) -> bool {
-        self.nearest(query).is_some_and(|n| n.distance <= radius)
+        // The nearest grid's answer where it covers the radius: the same.
+        self.nearest_within(query, radius).is_some()
     }
 
     /// How many of `points`, mapped into the tree's frame by `tree_from_points`,
@@ -629,6 +630,7 @@ mod tests {
                 let want = plain.nearest(&q).filter(|n| n.distance <= max);
                 let got = gridded.nearest_within(&q, max);
                 assert_eq!(got.map(|n| n.index), want.map(|n| n.index), "{q:?} max {max}");
+                assert_eq!(gridded.has_within(&q, max), want.is_some(), "{q:?} max {max}");
                 if let (Some(g), Some(w)) = (got, want) {
                     assert_eq!(g.distance, w.distance);
                     agreed += 1;
