@@ -109,8 +109,12 @@ pub fn facing_pixel(
 ) -> Option<(usize, Point3<f64>)> {
     let k = &frame.intrinsics;
     let pc = camera_from_model * p;
-    let facing = -(camera_from_model.rotation * n).dot(&pc.coords) / pc.coords.norm().max(f64::MIN_POSITIVE);
-    if facing <= min_facing_cos.max(0.0) {
+    // The cosine to the viewing ray, along / |pc|, above c ≥ 0: compared
+    // squared, without the root and the division of every sample (the
+    // answer differs only within rounding of the boundary cosine).
+    let along = -(camera_from_model.rotation * n).dot(&pc.coords);
+    let c = min_facing_cos.max(0.0);
+    if !(along > 0.0 && along * along > c * c * pc.coords.norm_squared()) {
         return None;
     }
     let px = k.project(&pc)?;
