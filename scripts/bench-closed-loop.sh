@@ -9,7 +9,8 @@
 #        scripts/bench-closed-loop.sh 1 8 --detect-bin
 #        CLOSED_LOOP_OUT=target/cl-b scripts/bench-closed-loop.sh 1 8 --no-surface-check
 # ZEROBP_BIN: a binary to run instead of building target/release/zerobp
-# (a copy keeps a long run safe from rebuilds); CLOSED_LOOP_OUT: the folder.
+# (a copy keeps a long run safe from rebuilds); CLOSED_LOOP_OUT: the folder;
+# CLOSED_LOOP_SEED: the first bin's seed (default 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -31,7 +32,7 @@ for p in "${parts[@]}"; do
   name=$(basename "$p" .stl)
   echo "[$n/${#parts[@]}] $name" >&2
   "$bin" demo --closed-loop --part "$p" --out "$out/work" --bins "$bins" --count "$count..$count" \
-    --seed 1 --max-triggers $((count * 2 + 4)) --summary-json "$out/$name.json" "$@" >&2
+    --seed "${CLOSED_LOOP_SEED:-1}" --max-triggers $((count * 2 + 4)) --summary-json "$out/$name.json" "$@" >&2
 done
 python3 - "$out" "${parts[@]}" <<'PY' | tee "$out/table.md"
 import json, os, sys
