@@ -407,7 +407,7 @@ pub struct AutoGraspParams {
     /// rim, rings of points a sample reach apart must be supported too: no
     /// hole or slot under the cup.)
     pub rim_points: usize,
-    /// Grasps kept at most (spread over the part's faces).
+    /// Grasps kept at most (spread over the part's faces and over each face).
     pub max_grasps: usize,
 }
 
@@ -419,15 +419,17 @@ impl Default for AutoGraspParams {
             plane_tolerance_m: 0.0015,
             max_normal_deviation_deg: 40.0,
             rim_points: 24,
-            max_grasps: 48,
+            max_grasps: 96,
         }
     }
 }
 
 /// The documented default when a part has no grasp file: suction grasps
 /// where the cup seals — flat faces and curved surfaces alike — approaching
-/// against the surface normal, the best seal first (priority 1, 2, …),
-/// spread over the part's faces and at least one cup radius apart.
+/// against the surface normal, spread over the part's faces and over each
+/// face, at least one cup radius apart: the best seal of every face
+/// direction first (priority 1), then round by round the point of each
+/// face farthest from its grasps so far (priority 2, 3, …).
 ///
 /// At each seed (a surface sample) the cup's disc is laid on the tangent
 /// plane of the surface patch under it (the surface within the cup's radius
@@ -537,14 +539,14 @@ impl<'a> GraspSurface<'a> {
                     bins.entry((cell(x), cell(y))).or_default().push((x, y, h));
                 }
             }
-            let height_under = |(qx, qy): (f64, f64)| -> Option<f64> {
+            let height_within = |(qx, qy): (f64, f64), within: f64| -> Option<f64> {
                 let mut best: Option<(f64, f64)> = None;
                 for i in cell(qx) - 1..=cell(qx) + 1 {
                     for j in cell(qy) - 1..=cell(qy) + 1 {
                         for &(x, y, h) in bins.get(&(i, j)).map_or(&[][..], Vec::as_slice) {
                             // Squared lateral distance: no square root per sample.
                             let lateral = (x - qx).powi(2) + (y - qy).powi(2);
-                            if lateral <= reach * reach && best.is_none_or(|b| lateral < b.0) {
+                            if lateral <= within * within && best.is_none_or(|b| lateral < b.0) {
                                 best = Some((lateral, h));
                             }
                         }
@@ -552,6 +554,7 @@ impl<'a> GraspSurface<'a> {
                 }
                 best.map(|b| b.1)
             };
+            let height_under = |q: (f64, f64)| height_within(q, reach);
             let circle = |r: f64, k: usize, count: usize| {
                 let t = std::f64::consts::TAU * k as f64 / count as f64;
                 (r * t.cos(), r * t.sin())
@@ -561,13 +564,19 @@ impl<'a> GraspSurface<'a> {
             else {
                 continue;
             };
-            // No hole or slot under the cup: the disc's inside is covered,
-            // on rings at a quarter, half and three quarters of the radius,
-            // a sample reach apart.
-            let covered = [0.25, 0.5, 0.75].iter().all(|f| {
-                let ring = radius_m * f;
-                let count = ((std::f64::consts::TAU * ring / reach).ceil() as usize).max(6);
-                (0..count).all(|k| height_under(circle(ring, k, count)).is_some())
+            // No hole or slot under the cup: every point of a lattice over
+            // the disc's inside (a sample spacing apart, out to 0.85 of the
+            // radius) has a sample within two spacings. Uniform samples leave
+            // a gap that wide by chance about once in 10⁵ points; a slot or
+            // a hole wider than four spacings shows (at the lip's reach of
+            // 2.5 spacings a 3 mm slot under a 12 mm cup did not).
+            let inside = 0.85 * radius_m;
+            let steps = (inside / spacing).ceil() as i64;
+            let covered = (-steps..=steps).all(|i| {
+                (-steps..=steps).all(|j| {
+                    let q = (i as f64 * spacing, j as f64 * spacing);
+                    q.0 * q.0 + q.1 * q.1 > inside * inside || height_within(q, 2.0 * spacing).is_some()
+                })
             });
             if !covered {
                 continue;
@@ -590,36 +599,79 @@ impl<'a> GraspSurface<'a> {
         }
         // The best seal first; between equal seals, the flatter patch.
         patches.sort_by(|a, b| (a.0 + a.1).total_cmp(&(b.0 + b.1)));
-        // Spread the grasps over the part's faces: group the patches by
-        // direction (25°) and take from the groups in turn, best first. A part
-        // lies on any of its faces in a bin; grasps all on one face would leave
-        // every part lying on that face unpickable.
-        let cos_group = 25f64.to_radians().cos();
-        let mut groups: Vec<Vec<(Point3<f64>, Vector3<f64>)>> = Vec::new();
-        for (_, _, p, n) in patches {
-            match groups.iter_mut().find(|g| g[0].1.dot(&n) > cos_group) {
-                Some(g) => g.push((p, n)),
-                None => groups.push(vec![(p, n)]),
-            }
-        }
-        let longest = groups.iter().map(Vec::len).max().unwrap_or(0);
-        let interleaved = (0..longest).flat_map(|k| groups.iter().filter_map(move |g| g.get(k).copied()));
         let mut out: Vec<Grasp> = Vec::new();
-        for (p, n) in interleaved {
-            if out.len() >= params.max_grasps {
-                break;
-            }
-            if out.iter().any(|g| (Point3::from(g.model_from_grasp.translation.vector) - p).norm() < radius_m) {
-                continue;
-            }
+        for (idx, round) in spread_over_faces(&patches, radius_m, params.max_grasps) {
+            let (_, _, p, n) = patches[idx];
             let name = format!("auto-{}", out.len() + 1);
-            let priority = out.len() as u32 + 1;
+            // All grasps of a round are alike: the round is the priority.
+            let priority = round as u32 + 1;
             if let Ok(g) = Grasp::from_approach(&name, &gripper.name, p, -n, None, priority, None) {
                 out.push(g);
             }
         }
         out
     }
+}
+
+/// Which of `patches` (sorted best seal first: spread, rms, lip, normal)
+/// become grasps, in order, each with its round (0 first).
+///
+/// The patches are grouped by direction (25°): a part lies on any of its
+/// faces in a bin, and grasps all on one face would leave every part lying
+/// on that face unpickable. Round 0 takes the best seal of every direction;
+/// each later round takes, direction by direction, the patch farthest from
+/// the grasps already on that direction, so the grasps of a face spread
+/// over all of it: a part whose face is half covered by another part or
+/// against a wall keeps a grasp on the other half. Every grasp lies at
+/// least `radius_m` from every other; at most `max_grasps`.
+fn spread_over_faces(
+    patches: &[(f64, f64, Point3<f64>, Vector3<f64>)],
+    radius_m: f64,
+    max_grasps: usize,
+) -> Vec<(usize, usize)> {
+    let cos_group = 25f64.to_radians().cos();
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for (i, &(_, _, _, n)) in patches.iter().enumerate() {
+        match groups.iter_mut().find(|g| patches[g[0]].3.dot(&n) > cos_group) {
+            Some(g) => g.push(i),
+            None => groups.push(vec![i]),
+        }
+    }
+    let mut out: Vec<(usize, usize)> = Vec::new();
+    let apart = |out: &[(usize, usize)], i: usize| {
+        let r2 = radius_m * radius_m;
+        out.iter().all(|&(j, _)| (patches[j].2 - patches[i].2).norm_squared() >= r2)
+    };
+    // Each patch's distance to the nearest grasp of its own direction.
+    let mut nearest: Vec<f64> = vec![f64::INFINITY; patches.len()];
+    for round in 0.. {
+        let mut added = false;
+        for g in &groups {
+            if out.len() >= max_grasps {
+                return out;
+            }
+            // The farthest (the best seal among equals: the first), apart
+            // from every grasp so far; in round 0 every distance is infinite.
+            let pick = g.iter().copied().filter(|&i| nearest[i] >= radius_m && apart(&out, i)).fold(
+                None,
+                |best: Option<usize>, i| match best {
+                    Some(b) if nearest[b] >= nearest[i] => Some(b),
+                    _ => Some(i),
+                },
+            );
+            if let Some(i) = pick {
+                out.push((i, round));
+                added = true;
+                for &j in g {
+                    nearest[j] = nearest[j].min((patches[j].2 - patches[i].2).norm());
+                }
+            }
+        }
+        if !added {
+            break;
+        }
+    }
+    out
 }
 
 /// A surface sample in a cup disc's coordinates: along u, along v, height.
@@ -1618,8 +1670,11 @@ mod tests {
         let gripper = Gripper::default_suction();
         let grasps = default_suction_grasps(&pts, &normals, &gripper, &AutoGraspParams::default());
         assert!(grasps.len() >= 4, "{}", grasps.len());
-        for (k, g) in grasps.iter().enumerate() {
-            assert_eq!(g.priority as usize, k + 1);
+        // The best of each face direction first (priority 1), then round by
+        // round: priorities never fall along the list.
+        assert_eq!(grasps[0].priority, 1);
+        assert!(grasps.windows(2).all(|w| w[0].priority <= w[1].priority));
+        for g in &grasps {
             assert_eq!(g.gripper, "suction");
             let p = g.model_from_grasp.translation.vector;
             let a = g.approach_in_model();
@@ -1638,6 +1693,36 @@ mod tests {
         assert!(grasps.iter().any(|g| g.approach_in_model().z > 0.999));
         assert!(grasps.iter().any(|g| g.approach_in_model().z < -0.999));
         assert!(default_suction_grasps(&pts, &normals, &jaw(), &AutoGraspParams::default()).is_empty());
+    }
+
+    #[test]
+    fn suction_grasps_spread_over_each_face() {
+        // A 200 × 40 mm plate: its top face holds a 10 mm cup anywhere along
+        // it. The grasps on that face reach both ends of it (a part half
+        // under another one keeps a grasp), each round adds one grasp per
+        // face direction, and no two grasps lie closer than the cup radius.
+        let plate = TriMesh::cuboid(Point3::new(-0.1, -0.02, -0.005), Point3::new(0.1, 0.02, 0.005));
+        let (pts, normals) = samples(&plate, 40_000);
+        let cup = Gripper::try_suction("cup", 0.01, 0.1).expect("cup");
+        let grasps = default_suction_grasps(&pts, &normals, &cup, &AutoGraspParams::default());
+        let top: Vec<&Grasp> = grasps.iter().filter(|g| g.approach_in_model().z < -0.999).collect();
+        assert!(top.len() >= 5, "{} grasps on the top face", top.len());
+        let xs: Vec<f64> = top.iter().map(|g| g.model_from_grasp.translation.vector.x).collect();
+        let (lo, hi) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| (l.min(x), h.max(x)));
+        assert!(lo < -0.07 && hi > 0.07, "the top face's grasps span {lo:.3}..{hi:.3} m");
+        // Top and bottom are the only faces wide enough: rounds alternate.
+        let first_two: Vec<u32> = grasps.iter().take(2).map(|g| g.priority).collect();
+        assert_eq!(first_two, [1, 1]);
+        assert!(top.iter().any(|g| g.priority == 2));
+        for (i, a) in grasps.iter().enumerate() {
+            for b in &grasps[i + 1..] {
+                let d = (a.model_from_grasp.translation.vector - b.model_from_grasp.translation.vector).norm();
+                assert!(d >= 0.01, "{} and {} {d} m apart", a.name, b.name);
+            }
+        }
+        // The cap holds.
+        let few = AutoGraspParams { max_grasps: 3, ..AutoGraspParams::default() };
+        assert_eq!(default_suction_grasps(&pts, &normals, &cup, &few).len(), 3);
     }
 
     #[test]
@@ -1713,9 +1798,13 @@ mod tests {
         let cup = Gripper::try_suction("suction", 0.006, 0.1).expect("a valid cup");
         let grasps = default_suction_grasps(&pts, &normals, &cup, &AutoGraspParams::default());
         assert!(grasps.len() >= 4, "{grasps:?}");
+        // The check resolves gaps wider than two sample spacings (the
+        // plates' 8640 mm² hold 30 000 samples: 0.54 mm apart): the lip may
+        // reach that far over the slot's edge, no farther.
+        let resolution = 2.0 * (8.64e-3f64 / 30_000.0).sqrt();
         for g in &grasps {
             let p = g.model_from_grasp.translation.vector;
-            assert!(p.x.abs() >= 0.0015 + 0.006 - 1e-3, "{} leaks over the slot at {p:?}", g.name);
+            assert!(p.x.abs() >= 0.0015 + 0.006 - resolution, "{} leaks over the slot at {p:?}", g.name);
         }
     }
 
