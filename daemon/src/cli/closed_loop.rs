@@ -282,7 +282,9 @@ pub fn run_cell(
                             };
                             count(&mut run.wrong, why.clone());
                             run.wrong_picks += 1;
-                            (false, format!("WRONG pick ({why}; {detail})"))
+                            let against =
+                                wrong_pose_evidence(&capture.depth, part, params, &cand.camera_from_model, &truths);
+                            (false, format!("WRONG pick ({why}; {detail}{against})"))
                         }
                     }
                 }
@@ -366,6 +368,43 @@ fn nearest<'a>(pose: &Rigid3, poses: impl Iterator<Item = &'a Rigid3>) -> Option
         .enumerate()
         .map(|(k, p)| (k, rotation_error(p, pose), translation_error(p, pose)))
         .min_by(|a, b| (a.2 + a.1 * 0.01).total_cmp(&(b.2 + b.1 * 0.01)))
+}
+
+/// For a wrong pick: how the sent pose and the nearest true pose compare
+/// on the pixels where the two place the part differently (the twin
+/// judge's evidence, on the measured points within a diameter of the sent
+/// pose's centre), and whether that truth is one of the sent pose's
+/// near-symmetric twins — the diagnosis of a flip: the evidence misled the
+/// judge, or the judge never saw the true turn.
+fn wrong_pose_evidence(
+    depth: &zerobp_core::frame::depth::DepthFrame,
+    part: &zerobp_pipeline::PickablePart,
+    params: &PipelineParams,
+    sent: &Rigid3,
+    truths: &[Rigid3],
+) -> String {
+    let model = &part.part;
+    let Some((k, _, _)) = nearest(sent, truths.iter()) else { return String::new() };
+    let truth = &truths[k];
+    let centre = sent * model.centroid;
+    let reach2 = model.diameter_m * model.diameter_m;
+    let points: Vec<_> = (0..depth.width() as usize * depth.height() as usize)
+        .filter_map(|i| depth.point_at(i))
+        .filter(|q| (q - centre).norm_squared() <= reach2)
+        .collect();
+    let ev = zerobp_pipeline::passes::twin_evidence(depth, &points, model, sent, truth, params);
+    let twin = model
+        .near_symmetries
+        .iter()
+        .map(|s| (rotation_error(&(sent * s), truth), translation_error(&(sent * s), truth)))
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    let twin = twin.map_or("no twins".to_string(), |(r, d)| {
+        format!("its nearest twin {:.0}° {:.1} mm from the truth", r.to_degrees(), d * 1e3)
+    });
+    format!(
+        "; where it and the nearest truth differ, {} measured points or pixels speak for it and {} for the truth; {twin}",
+        ev.for_pose, ev.for_twin
+    )
 }
 
 /// The pick the true poses give on this frame: every instance offered at
