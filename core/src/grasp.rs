@@ -404,8 +404,8 @@ pub struct AutoGraspParams {
     pub max_normal_deviation_deg: f64,
     /// Points on the cup's rim that must each have patch surface under them
     /// (within 2.5 sample spacings): the cup is fully supported. (Inside the
-    /// rim, rings of points a sample reach apart must be supported too: no
-    /// hole or slot under the cup.)
+    /// rim, every point of a lattice a sample spacing apart must have a
+    /// sample within two spacings: no hole or slot under the cup.)
     pub rim_points: usize,
     /// Grasps kept at most (spread over the part's faces and over each face).
     pub max_grasps: usize,
@@ -652,13 +652,10 @@ fn spread_over_faces(
             }
             // The farthest (the best seal among equals: the first), apart
             // from every grasp so far; in round 0 every distance is infinite.
-            let pick = g.iter().copied().filter(|&i| nearest[i] >= radius_m && apart(&out, i)).fold(
-                None,
-                |best: Option<usize>, i| match best {
-                    Some(b) if nearest[b] >= nearest[i] => Some(b),
-                    _ => Some(i),
-                },
-            );
+            let pick = g.iter().copied().filter(|&i| apart(&out, i)).fold(None, |best: Option<usize>, i| match best {
+                Some(b) if nearest[b] >= nearest[i] => Some(b),
+                _ => Some(i),
+            });
             if let Some(i) = pick {
                 out.push((i, round));
                 added = true;

@@ -255,7 +255,8 @@ pub fn run_cell(
                             base_from_camera: &base_from_camera,
                         },
                     );
-                    let near = nearest(&cand.camera_from_model, truths.iter()).map_or((0.0, 0.0), |(_, r, d)| (r, d));
+                    let nearest_truth = nearest(&cand.camera_from_model, truths.iter());
+                    let near = nearest_truth.map_or((0.0, 0.0), |(_, r, d)| (r, d));
                     let detail = format!(
                         "score {:.2}, {} tilted {:.0}°, nearest true pose {:.0}° {:.1} mm off",
                         cand.score,
@@ -282,8 +283,9 @@ pub fn run_cell(
                             };
                             count(&mut run.wrong, why.clone());
                             run.wrong_picks += 1;
-                            let against =
-                                wrong_pose_evidence(&capture.depth, part, params, &cand.camera_from_model, &truths);
+                            let against = nearest_truth.map_or(String::new(), |(k, _, _)| {
+                                wrong_pose_evidence(&capture.depth, part, params, &cand.camera_from_model, &truths[k])
+                            });
                             (false, format!("WRONG pick ({why}; {detail}{against})"))
                         }
                     }
@@ -370,7 +372,7 @@ fn nearest<'a>(pose: &Rigid3, poses: impl Iterator<Item = &'a Rigid3>) -> Option
         .min_by(|a, b| (a.2 + a.1 * 0.01).total_cmp(&(b.2 + b.1 * 0.01)))
 }
 
-/// For a wrong pick: how the sent pose and the nearest true pose compare
+/// For a wrong pick: how the sent pose and `truth`, the nearest true pose, compare
 /// on the pixels where the two place the part differently (the twin
 /// judge's evidence, on the measured points within a diameter of the sent
 /// pose's centre), and whether that truth is one of the sent pose's
@@ -381,11 +383,9 @@ fn wrong_pose_evidence(
     part: &zerobp_pipeline::PickablePart,
     params: &PipelineParams,
     sent: &Rigid3,
-    truths: &[Rigid3],
+    truth: &Rigid3,
 ) -> String {
     let model = &part.part;
-    let Some((k, _, _)) = nearest(sent, truths.iter()) else { return String::new() };
-    let truth = &truths[k];
     let centre = sent * model.centroid;
     let reach2 = model.diameter_m * model.diameter_m;
     let points: Vec<_> = (0..depth.width() as usize * depth.height() as usize)
