@@ -149,6 +149,20 @@ pub struct Twins {
     /// diameter, at least `judge_tol_min_m`.
     pub judge_tol_frac: f64,
     pub judge_tol_min_m: f64,
+    /// When the pose agrees with the frame less than this at that tolerance
+    /// (0 = never), it and its twins are judged at `coarse_tol_frac` of the
+    /// diameter instead (at least `judge_tol_min_m`): a pose that settled a
+    /// little off agrees with nothing at the fine tolerance, and neither do
+    /// its twins, so the judge cannot see the half turn the frame speaks
+    /// against (obj_04 in the closed-loop cell: 1.4 mm off a 139 mm part,
+    /// the frame 80 : 1 for the truth). The fine tolerance stays for the
+    /// rest: the flat of a D-shaft is told apart only there (the whole
+    /// judge at 2 % of d: dev AR top-layer 0.693 → 0.702, but val detected
+    /// 0.541 → 0.533, the D-shafts −0.09 and −0.14). This: dev 0.700, val
+    /// detected 0.548, the cell's seeds 1–4 6 wrong picks against 14
+    /// (BENCHMARKS.md, session 22).
+    pub coarse_below: f64,
+    pub coarse_tol_frac: f64,
     /// Model surface facing the camera within this cosine of the viewing
     /// ray is judged against the depth (0.34 ≈ 70°).
     pub judge_min_facing_cos: f64,
@@ -218,6 +232,8 @@ impl Default for Twins {
             continuous_step_deg: search.continuous_step_deg,
             judge_tol_frac: 0.01,
             judge_tol_min_m: 0.001,
+            coarse_below: 0.05,
+            coarse_tol_frac: 0.02,
             judge_min_facing_cos: 0.34,
             judge_probe_points: 3000,
             icp_voxel_frac: 0.045,
@@ -281,6 +297,12 @@ impl Twins {
     /// The twin judge's agreement tolerance for a part of `diameter_m`.
     pub fn judge_tol_m(&self, diameter_m: f64) -> f64 {
         (self.judge_tol_frac * diameter_m).max(self.judge_tol_min_m)
+    }
+
+    /// The judge's coarse tolerance (`coarse_below`) for a part of
+    /// `diameter_m`.
+    pub fn coarse_tol_m(&self, diameter_m: f64) -> f64 {
+        (self.coarse_tol_frac * diameter_m).max(self.judge_tol_min_m)
     }
 }
 

@@ -154,6 +154,8 @@ pub struct PartModel {
     /// tolerance ([`crate::params::Twins::judge_tol_m`]): the same answers
     /// as `dense_tree`'s, faster.
     pub dense_grid: RadiusGrid,
+    /// …and at its coarse tolerance ([`crate::params::Twins::coarse_tol_m`]).
+    pub dense_coarse_grid: RadiusGrid,
     /// Rotations (`model_from_model`) that map most of the surface onto
     /// itself without being symmetries: a hole or a boss on one side only.
     /// A registered pose is checked against each of these twins.
@@ -206,6 +208,7 @@ impl PartModel {
             tree,
             dense_tree: KdTree3::new(part.samples),
             dense_grid: RadiusGrid::new(part.samples, params.twins.judge_tol_m(part.diameter_m)).with_band(),
+            dense_coarse_grid: RadiusGrid::new(part.samples, params.twins.coarse_tol_m(part.diameter_m)).with_band(),
             dense_points: part.samples.to_vec(),
             dense_normals: part.normals.to_vec(),
             near_symmetries,

@@ -18,7 +18,7 @@ use nalgebra::{Point3, Vector3};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{Segment, SegmentParams, split_by_boundaries};
 use zerobp_core::frame::verify::{suppress_duplicates, verify_pose, verify_pose_facing_each};
-use zerobp_core::geometry::spatial::KdTree3;
+use zerobp_core::geometry::spatial::{KdTree3, RadiusGrid};
 use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::metrics;
@@ -71,7 +71,7 @@ pub fn resolve_near_symmetry(
         // The evidence's placement of each judged pose, made when first
         // compared.
         let sides: Vec<OnceCell<EvidenceSide>> = judged.iter().map(|_| OnceCell::new()).collect();
-        let side = |m: usize| sides[m].get_or_init(|| EvidenceSide::of(points, model, &judged[m], params));
+        let side = |m: usize| sides[m].get_or_init(|| EvidenceSide::of(points, model, &judged[m]));
         // The first of the best: a twin replaces the pose only by agreeing
         // strictly better.
         let mut best = 0;
@@ -137,8 +137,8 @@ pub fn twin_ambiguous(
         .filter(|t| if own > 0.0 { t.agreement / own >= 1.0 - tw.pick_margin } else { t.agreement > 0.0 })
         .filter(|t| pose_distance(model, pose, &t.pose) >= distinct)
         .any(|t| {
-            let side = placed.get_or_insert_with(|| EvidenceSide::of(points, model, &judged[0], params));
-            let ev = side.against(&EvidenceSide::of(points, model, t, params), points, model, params);
+            let side = placed.get_or_insert_with(|| EvidenceSide::of(points, model, &judged[0]));
+            let ev = side.against(&EvidenceSide::of(points, model, t), points, model, params);
             let told_apart = ev.favours_pose(tw.evidence_min, tw.pick_evidence_ratio);
             tracing::debug!(
                 agreement = t.agreement / own.max(f64::MIN_POSITIVE),
@@ -194,7 +194,8 @@ pub fn twin_evidence(
     twin: &Rigid3,
     params: &PipelineParams,
 ) -> TwinEvidence {
-    let place = |p: &Rigid3| EvidenceSide::of(points, model, &Judged::new(df, &[], model, p, params), params);
+    let fine = params.twins.judge_tol_m(model.diameter_m);
+    let place = |p: &Rigid3| EvidenceSide::of(points, model, &Judged::new(df, &[], model, p, fine, params));
     place(pose).against(&place(twin), points, model, params)
 }
 
@@ -212,16 +213,17 @@ struct EvidenceSide {
     /// acos(`twins.judge_min_facing_cos`) of the viewing ray) with the
     /// depth measured more than the tolerance behind them.
     behind: Vec<(usize, usize)>,
+    /// The tolerance it was judged at (both sides of a comparison share it).
+    tol_m: f64,
 }
 
 impl EvidenceSide {
-    /// Places a judged pose: its seen-through samples are the judge's
-    /// violations.
-    fn of(points: &[Point3<f64>], model: &PartModel, judged: &Judged, params: &PipelineParams) -> Self {
-        let fine = params.twins.judge_tol_m(model.diameter_m);
+    /// Places a judged pose at the tolerance it was judged at: its
+    /// seen-through samples are the judge's violations.
+    fn of(points: &[Point3<f64>], model: &PartModel, judged: &Judged) -> Self {
         let inverse = judged.pose.inverse();
-        let on = points.iter().map(|q| dense_has_within(model, &(inverse * q), fine)).collect();
-        EvidenceSide { pose: judged.pose, inverse, on, behind: judged.seen_through.clone() }
+        let on = points.iter().map(|q| dense_has_within(model, &(inverse * q), judged.tol_m)).collect();
+        EvidenceSide { pose: judged.pose, inverse, on, behind: judged.seen_through.clone(), tol_m: judged.tol_m }
     }
 
     /// The evidence for this pose against `twin` (placed on the same
@@ -233,7 +235,8 @@ impl EvidenceSide {
         model: &PartModel,
         params: &PipelineParams,
     ) -> TwinEvidence {
-        let fine = params.twins.judge_tol_m(model.diameter_m);
+        debug_assert_eq!(self.tol_m, twin.tol_m);
+        let fine = self.tol_m;
         let apart = params.twins.evidence_apart * fine;
         // Off within `apart`: at the tolerance itself, the test already made.
         let off = |side: &EvidenceSide, k: usize, q: &Point3<f64>| {
@@ -272,11 +275,16 @@ impl EvidenceSide {
 /// grid built for the judge's tolerance answers that radius, the tree any
 /// other (the same answers).
 fn dense_has_within(model: &PartModel, q: &Point3<f64>, radius: f64) -> bool {
-    if model.dense_grid.radius() == radius {
-        model.dense_grid.has_within(q)
-    } else {
-        model.dense_tree.has_within(q, radius)
+    match dense_grid_of(model, radius) {
+        Some(grid) => grid.has_within(q),
+        None => model.dense_tree.has_within(q, radius),
     }
+}
+
+/// The dense samples' grid built for `radius` (the judge's fine or coarse
+/// tolerance), if any.
+fn dense_grid_of(model: &PartModel, radius: f64) -> Option<&RadiusGrid> {
+    [&model.dense_grid, &model.dense_coarse_grid].into_iter().find(|g| g.radius() == radius)
 }
 
 /// How far apart `a` and `b` place the part, as the pick's judge measures
@@ -304,15 +312,26 @@ struct Judged {
     /// depth measured more than the judge's tolerance behind them (the
     /// verification's violations).
     seen_through: Vec<(usize, usize)>,
+    /// The tolerance of both (see [`judge_twins`]).
+    tol_m: f64,
 }
 
 impl Judged {
     /// Judges `pose` with `probe` (measured points, camera frame; empty:
-    /// agreement 0).
-    fn new(df: &DepthFrame, probe: &[Point3<f64>], model: &PartModel, pose: &Rigid3, params: &PipelineParams) -> Self {
+    /// agreement 0) at `fine` (m).
+    fn new(
+        df: &DepthFrame,
+        probe: &[Point3<f64>],
+        model: &PartModel,
+        pose: &Rigid3,
+        fine: f64,
+        params: &PipelineParams,
+    ) -> Self {
         let tw = &params.twins;
-        let fine = tw.judge_tol_m(model.diameter_m);
-        let on_dense = model.dense_grid.count_within_or_tree(&model.dense_tree, probe, &pose.inverse(), fine);
+        let on_dense = match dense_grid_of(model, fine) {
+            Some(grid) => grid.count_within(probe, &pose.inverse()),
+            None => model.dense_tree.count_within(probe, &pose.inverse(), fine),
+        };
         let on_model = on_dense as f64 / probe.len().max(1) as f64;
         let mut seen_through = Vec::new();
         let v = verify_pose_facing_each(
@@ -324,7 +343,7 @@ impl Judged {
             tw.judge_min_facing_cos,
             |j, i| seen_through.push((j, i)),
         );
-        Judged { pose: *pose, agreement: v.score * on_model, seen_through }
+        Judged { pose: *pose, agreement: v.score * on_model, seen_through, tol_m: fine }
     }
 }
 
@@ -350,7 +369,14 @@ fn judge_twins(
     // looks like an occluder.
     let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
     let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
-    let score = |p: &Rigid3| Judged::new(df, &probe, model, p, params);
+    // The judge's tolerance, unless the pose agrees with nothing there (it
+    // settled a little off, and its twins then agree with nothing either):
+    // then the coarser one, so that the judge still sees which of them the
+    // frame holds.
+    let fine = tw.judge_tol_m(model.diameter_m);
+    let own = Judged::new(df, &probe, model, pose, fine, params);
+    let tol = if own.agreement < tw.coarse_below { tw.coarse_tol_m(model.diameter_m) } else { fine };
+    let score = |p: &Rigid3| Judged::new(df, &probe, model, p, tol, params);
     let target = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree).ok()?;
     // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
     // against 0.484 AR on the dev suite) at 45 % of the ICP time.
@@ -359,7 +385,7 @@ fn judge_twins(
         max_correspondence_m: tw.icp_correspondence_frac * model.diameter_m,
         ..IcpParams::for_diameter(model.diameter_m)
     };
-    let mut judged = vec![score(pose)];
+    let mut judged = vec![if tol == fine { own } else { score(pose) }];
     for s in &model.near_symmetries {
         let twin = pose * s;
         let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
@@ -935,6 +961,52 @@ mod tests {
         // The right pose stays.
         let kept = resolve_near_symmetry(&df, &points, &model, truth, &params);
         assert!(close(&kept, &truth, 3.0, 2.0));
+    }
+
+    #[test]
+    fn a_flipped_twin_is_turned_back_on_depth_noisier_than_the_fine_tolerance() {
+        // The plate's frame with depth noise of 1.6 mm (σ) against the
+        // judge's fine 1 mm: at that tolerance neither a twin nor the truth
+        // agrees with anything, so the judge takes its coarse tolerance.
+        let (model, truth, df, _) = plate_in_view();
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut uniform = move || {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let noisy: Vec<f32> = df
+            .depth_m()
+            .iter()
+            .map(|&z| {
+                if z <= 0.0 {
+                    return z;
+                }
+                let g = (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos();
+                z + (0.0016 * g) as f32
+            })
+            .collect();
+        let df = DepthFrame::try_new(df.intrinsics, noisy).expect("depth");
+        let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
+        let params = PipelineParams::default();
+        let tw = &params.twins;
+        assert!(tw.coarse_tol_m(model.diameter_m) > tw.judge_tol_m(model.diameter_m));
+        let fine = |p: &Rigid3| Judged::new(&df, &points, &model, p, tw.judge_tol_m(model.diameter_m), &params);
+        assert!(fine(&truth).agreement < tw.coarse_below, "the fine judge sees nothing: {}", fine(&truth).agreement);
+        for twin in &model.near_symmetries {
+            let resolved = resolve_near_symmetry(&df, &points, &model, truth * twin, &params);
+            assert!(close(&resolved, &truth, 3.0, 2.0), "from a twin: {resolved:?}");
+        }
+        let kept = resolve_near_symmetry(&df, &points, &model, truth, &params);
+        assert!(close(&kept, &truth, 3.0, 2.0));
+        // The fine judge alone keeps a twin.
+        let mut fine_only = params.clone();
+        fine_only.twins.coarse_below = 0.0;
+        let kept_twins = model
+            .near_symmetries
+            .iter()
+            .filter(|s| !close(&resolve_near_symmetry(&df, &points, &model, truth * *s, &fine_only), &truth, 3.0, 2.0))
+            .count();
+        assert!(kept_twins > 0, "without the coarse tolerance every twin is turned back too");
     }
 
     #[test]
