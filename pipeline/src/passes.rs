@@ -271,9 +271,9 @@ impl EvidenceSide {
     }
 }
 
-/// Whether a dense sample lies within `radius` of `q` (model frame): the
-/// grid built for the judge's tolerance answers that radius, the tree any
-/// other (the same answers).
+/// Whether a dense sample lies within `radius` of `q` (model frame): a
+/// grid built for one of the judge's tolerances answers that radius, the
+/// tree any other (the same answers).
 fn dense_has_within(model: &PartModel, q: &Point3<f64>, radius: f64) -> bool {
     match dense_grid_of(model, radius) {
         Some(grid) => grid.has_within(q),
@@ -318,19 +318,19 @@ struct Judged {
 
 impl Judged {
     /// Judges `pose` with `probe` (measured points, camera frame; empty:
-    /// agreement 0) at `fine` (m).
+    /// agreement 0) at `tol_m`, the fine or the coarse tolerance.
     fn new(
         df: &DepthFrame,
         probe: &[Point3<f64>],
         model: &PartModel,
         pose: &Rigid3,
-        fine: f64,
+        tol_m: f64,
         params: &PipelineParams,
     ) -> Self {
         let tw = &params.twins;
-        let on_dense = match dense_grid_of(model, fine) {
+        let on_dense = match dense_grid_of(model, tol_m) {
             Some(grid) => grid.count_within(probe, &pose.inverse()),
-            None => model.dense_tree.count_within(probe, &pose.inverse(), fine),
+            None => model.dense_tree.count_within(probe, &pose.inverse(), tol_m),
         };
         let on_model = on_dense as f64 / probe.len().max(1) as f64;
         let mut seen_through = Vec::new();
@@ -339,11 +339,11 @@ impl Judged {
             &model.dense_points,
             &model.dense_normals,
             pose,
-            fine,
+            tol_m,
             tw.judge_min_facing_cos,
             |j, i| seen_through.push((j, i)),
         );
-        Judged { pose: *pose, agreement: v.score * on_model, seen_through, tol_m: fine }
+        Judged { pose: *pose, agreement: v.score * on_model, seen_through, tol_m }
     }
 }
 
