@@ -236,11 +236,11 @@ impl EvidenceSide {
         params: &PipelineParams,
     ) -> TwinEvidence {
         debug_assert_eq!(self.tol_m, twin.tol_m);
-        let fine = self.tol_m;
-        let apart = params.twins.evidence_apart * fine;
+        let tol = self.tol_m;
+        let apart = params.twins.evidence_apart * tol;
         // Off within `apart`: at the tolerance itself, the test already made.
         let off = |side: &EvidenceSide, k: usize, q: &Point3<f64>| {
-            !side.on[k] && (apart == fine || !dense_has_within(model, &(side.inverse * q), apart))
+            !side.on[k] && (apart == tol || !dense_has_within(model, &(side.inverse * q), apart))
         };
         let mut ev = TwinEvidence::default();
         for (k, q) in points.iter().enumerate() {
@@ -965,33 +965,23 @@ mod tests {
 
     #[test]
     fn a_flipped_twin_is_turned_back_on_depth_noisier_than_the_fine_tolerance() {
-        // The plate's frame with depth noise of 1.6 mm (σ) against the
-        // judge's fine 1 mm: at that tolerance neither a twin nor the truth
-        // agrees with anything, so the judge takes its coarse tolerance.
-        let (model, truth, df, _) = plate_in_view();
-        let mut state = 0x2545_f491_4f6c_dd1d_u64;
-        let mut uniform = move || {
-            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        };
-        let noisy: Vec<f32> = df
-            .depth_m()
-            .iter()
-            .map(|&z| {
-                if z <= 0.0 {
-                    return z;
-                }
-                let g = (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos();
-                z + (0.0016 * g) as f32
-            })
-            .collect();
-        let df = DepthFrame::try_new(df.intrinsics, noisy).expect("depth");
+        // The plate's frame with depth noise of 1.3 mm (σ) against the
+        // judge's fine 1 % of d (0.73 mm, its floor lowered for the test;
+        // the coarse tolerance twice that): at the fine one neither a twin
+        // nor the truth agrees with anything, so the judge takes the coarse.
+        let (model, truth, clean, _) = plate_in_view();
+        // (Every seed from 1 to 10 passes; the noise is far from the edge.)
+        let mut rng = zerobp_core::rng::SplitMix64::new(7);
+        let noisy: Vec<f32> =
+            clean.depth_m().iter().map(|&z| if z > 0.0 { z + (0.0013 * rng.normal()) as f32 } else { z }).collect();
+        let df = DepthFrame::try_new(clean.intrinsics, noisy).expect("depth");
         let points: Vec<Point3<f64>> = (0..df.depth_m().len()).filter_map(|i| df.point_at(i)).collect();
-        let params = PipelineParams::default();
+        let mut params = PipelineParams::default();
+        params.twins.judge_tol_min_m = 0.0005;
         let tw = &params.twins;
         assert!(tw.coarse_tol_m(model.diameter_m) > tw.judge_tol_m(model.diameter_m));
-        let fine = |p: &Rigid3| Judged::new(&df, &points, &model, p, tw.judge_tol_m(model.diameter_m), &params);
-        assert!(fine(&truth).agreement < tw.coarse_below, "the fine judge sees nothing: {}", fine(&truth).agreement);
+        let fine = Judged::new(&df, &points, &model, &truth, tw.judge_tol_m(model.diameter_m), &params).agreement;
+        assert!(fine < tw.coarse_below, "the fine judge sees nothing: {fine}");
         for twin in &model.near_symmetries {
             let resolved = resolve_near_symmetry(&df, &points, &model, truth * twin, &params);
             assert!(close(&resolved, &truth, 3.0, 2.0), "from a twin: {resolved:?}");
