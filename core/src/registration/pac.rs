@@ -261,10 +261,16 @@ pub struct PacParams {
     pub hypotheses: usize,
     /// Inlier distance of hypothesis verification, in voxels.
     pub inlier_voxels: f64,
-    /// Best distinct hypotheses refined by ICP (the coarse pass).
+    /// Best distinct hypotheses refined by ICP (the coarse pass). The
+    /// hypotheses' inlier ranking is a poor guide: on the dev suite the
+    /// start that ends best is not among the first 8 in 44 % of
+    /// registrations, and 8 starts (all fine) gave AR 0.700, 16 0.723, 24
+    /// 0.753, 32 0.764, 48 0.762 (BENCHMARKS.md, "ICP from more starts").
     pub icp_starts: usize,
     /// Of those, the ones that agree best after the coarse pass get the
-    /// fine pass (`>= icp_starts`: all of them).
+    /// fine pass (`>= icp_starts`: all of them). With 32 coarse starts, 8
+    /// fine ones lose nothing on the dev suite (AR 0.764 both) for less
+    /// time.
     pub fine_starts: usize,
 }
 
@@ -278,7 +284,7 @@ impl Default for PacParams {
             position_aware: true,
             hypotheses: 128,
             inlier_voxels: 1.5,
-            icp_starts: 8,
+            icp_starts: 32,
             fine_starts: 8,
         }
     }
