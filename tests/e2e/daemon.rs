@@ -410,7 +410,8 @@ fn a_hung_camera_is_killed_and_answered_with_a_fault() {
     // A duration no other program on a shared machine is likely to sleep,
     // matched exactly below (a looser pattern once matched a shell's
     // `sleep 300` beside the tests).
-    let cfg = exec_config(dir.path(), &pty.daemon, "sleep 31.25", "");
+    const HUNG: &str = "sleep 31.25";
+    let cfg = exec_config(dir.path(), &pty.daemon, HUNG, "");
     let part = shared_part("itodd/obj_10.stl");
     let store = dir.path().join("store");
     assert!(
@@ -433,7 +434,7 @@ fn a_hung_camera_is_killed_and_answered_with_a_fault() {
     }
     assert!(d.stop().success());
     let mut ps = String::new();
-    let _ = Command::new("pgrep").args(["-fx", "sleep 31.25"]).stdout(Stdio::piped()).spawn().map(|mut c| {
+    let _ = Command::new("pgrep").args(["-fx", HUNG]).stdout(Stdio::piped()).spawn().map(|mut c| {
         let _ = c.stdout.take().map(|mut o| o.read_to_string(&mut ps));
         let _ = c.wait();
     });
