@@ -65,8 +65,14 @@ pub struct LearnedParams {
     pub patch_points: usize,
     /// Inlier distance of hypothesis verification, in stage-0 voxels.
     pub inlier_voxels: f64,
-    /// Best distinct hypotheses refined by ICP.
+    /// Best distinct hypotheses refined by ICP (the coarse pass)… As for
+    /// the handcrafted backend, the hypotheses' ranking is a poor guide: on
+    /// the dev suite (calibrated bin, int8) 4 starts gave AR 0.697, 32 with
+    /// 8 fine 0.760 (BENCHMARKS.md, "Where dev's AR is lost now").
     pub icp_starts: usize,
+    /// …and of those, the ones that agree best after it get the fine pass
+    /// (`>= icp_starts`: all of them).
+    pub fine_starts: usize,
     /// Random subsets tried when a scene instance does not fit.
     pub subset_tries: usize,
     /// Seed of those subsets.
@@ -81,7 +87,8 @@ impl Default for LearnedParams {
             fine_steps: 3,
             patch_points: 32,
             inlier_voxels: 1.5,
-            icp_starts: 4,
+            icp_starts: 32,
+            fine_starts: 8,
             subset_tries: 6,
             seed: 0x5eed,
         }
@@ -521,7 +528,7 @@ pub fn register_report(
         model.voxel0_m,
         thr,
         d,
-        IcpStarts { coarse: params.icp_starts, fine: params.icp_starts },
+        IcpStarts { coarse: params.icp_starts, fine: params.fine_starts },
     )
     .into_iter()
     .next()
