@@ -49,13 +49,15 @@ impl Input {
 /// Settings of the sessions.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SessionOptions {
-    /// ONNX Runtime intra-op threads per session.
+    /// ONNX Runtime intra-op threads per session. One: the registrations
+    /// already run on the pipeline's threads, one per core, and a second
+    /// intra-op thread per graph only spins against them.
     pub intra_threads: usize,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { intra_threads: 2 }
+        Self { intra_threads: 1 }
     }
 }
 

@@ -574,10 +574,15 @@ impl Registrar for LearnedRegistrar {
         Ok(register(&self.model, scene_points, &self.graphs, &self.params)?)
     }
 
-    /// ONNX Runtime runs each graph on its own intra-op threads: one
-    /// registration at a time.
+    /// Yes: each graph's session sits behind its own mutex
+    /// ([`PacGraphs::run`]), so registrations on the pipeline's threads
+    /// overlap one's host steps (pyramid, hypotheses, ICP: 57 % of its
+    /// CPU) with another's graph runs. With one intra-op thread per graph
+    /// (the default) the dev suite's learned estimates take 2.8 s per
+    /// image where they took 5.0 s on 2 cores, bit-identical
+    /// (BENCHMARKS.md, "The learned backend on the pipeline's threads").
     fn concurrent(&self) -> bool {
-        false
+        true
     }
 }
 

@@ -360,3 +360,45 @@ fn registration_runs_end_to_end_at_every_precision() {
         }
     }
 }
+
+/// The learned registrar says it may run on several threads at once
+/// (`Registrar::concurrent`): registrations run side by side through the
+/// same sessions give exactly the poses they give one after another.
+#[test]
+fn registrations_side_by_side_match_one_after_another() {
+    use nalgebra::Vector3;
+    use zerobp_core::geometry::mesh::TriMesh;
+    use zerobp_core::geometry::transform::Rigid3;
+    use zerobp_core::registration::pac::Registrar;
+    use zerobp_learned::register::LearnedParams;
+    use zerobp_learned::{LearnedModel, LearnedRegistrar};
+
+    let mesh = TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.08, 0.05, 0.01))
+        .merged(&TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.01), nalgebra::Point3::new(0.01, 0.05, 0.03)));
+    let d = mesh.diameter();
+    let samples = mesh.sample_surface(20_000, 1);
+    let views: Vec<_> = [
+        Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
+        Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
+        Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
+        Rigid3::new(Vector3::new(0.02, 0.01, 0.62), Vector3::new(0.0, 0.0, 1.5)),
+    ]
+    .iter()
+    .map(|t| view(&mesh, t))
+    .collect();
+    let Some((graphs, _)) = open(Precision::Int8) else { return };
+    let params = LearnedParams::default();
+    let model = LearnedModel::new(&graphs, &samples.points, &samples.normals, d, &params).expect("model side");
+    let registrar = LearnedRegistrar::new(std::sync::Arc::new(graphs), model, params);
+    assert!(registrar.concurrent());
+    let pose = |v: &Vec<nalgebra::Point3<f64>>| registrar.register(v).map(|r| r.camera_from_model).ok();
+    let in_turn: Vec<_> = views.iter().map(pose).collect();
+    assert!(in_turn.iter().all(Option::is_some), "{in_turn:?}");
+    for _ in 0..2 {
+        let side_by_side: Vec<_> = std::thread::scope(|s| {
+            let handles: Vec<_> = views.iter().map(|v| s.spawn(move || pose(v))).collect();
+            handles.into_iter().map(|h| h.join().expect("registration thread")).collect()
+        });
+        assert_eq!(side_by_side, in_turn);
+    }
+}

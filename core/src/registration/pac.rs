@@ -516,7 +516,7 @@ pub trait Registrar: Send + Sync + std::fmt::Debug {
     /// `camera_from_model` with its inliers.
     fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError>;
     /// Whether several registrations may run at once on the pipeline's
-    /// threads (a backend with its own intra-op threads says no).
+    /// threads (a backend that cannot share its state says no).
     fn concurrent(&self) -> bool {
         true
     }

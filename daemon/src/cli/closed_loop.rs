@@ -99,6 +99,8 @@ pub struct BinRun {
 #[derive(Debug, Default, Serialize)]
 pub struct Summary {
     pub part: String,
+    /// The registration backend that ran (`fpfh`, `pac-int8`, …).
+    pub backend: String,
     pub image: [u32; 2],
     pub bin_detected: bool,
     #[serde(flatten)]
@@ -158,6 +160,7 @@ pub fn run_cell(
     let mut sim_part = SimPart::from_cad(&mesh, 32).with_context(|| format!("collision shape of {name}"))?;
     let mut summary = Summary {
         part: name.to_string(),
+        backend: part.part.backend_name().to_string(),
         image: [cfg.intrinsics.width, cfg.intrinsics.height],
         bin_detected: a.detect_bin,
         ..Summary::default()
@@ -429,9 +432,10 @@ fn truth_pick(
 /// Prints the summary and writes it as JSON when asked.
 pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
     println!(
-        "{}: {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}; the true poses could pick in {} of them, the others {:?}); parts {} → {} ({:.0} % cleared on average); \
+        "{} ({}): {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}; the true poses could pick in {} of them, the others {:?}); parts {} → {} ({:.0} % cleared on average); \
          good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
         s.part,
+        s.backend,
         s.total.triggers,
         s.total.good_picks,
         s.total.wrong_picks,

@@ -88,6 +88,8 @@ pub struct DemoArgs {
     /// picked one cyan), drawn after the trigger's vision time is taken.
     #[arg(long, requires = "closed_loop")]
     overlays: bool,
+    #[command(flatten)]
+    learned: crate::cli::backend::BackendArgs,
 }
 
 pub fn run(a: &DemoArgs) -> Result<()> {
@@ -127,6 +129,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         if prepared.rebuilt.is_some() { "prepared" } else { "cached" },
         prepared.model.body.diameter_m * 1e3
     );
+    let graphs = a.learned.graphs()?;
     if a.closed_loop {
         let mut params = match &a.params {
             Some(path) => crate::parts::read_pipeline_params(path)?,
@@ -138,7 +141,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         params.reuse.enabled &= !a.no_reuse;
         let mut settings = zerobp_pipeline::PickSettings::default();
         settings.params.surface_check = !a.no_surface_check;
-        let loaded = crate::serve::worker::load_part(&store, &name, "suction", &params, None)?;
+        let loaded = crate::serve::worker::load_part(&store, &name, "suction", &params, graphs.as_ref())?;
         let cell = crate::cli::closed_loop::CellArgs {
             count: [lo, hi],
             seed: a.seed,
@@ -157,6 +160,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     eprintln!("camera: {}", crate::serve::camera::Camera::describe(&camera));
     let mut est = PacEstimator::new(store, BTreeMap::from([(1, name.clone())]), BaseFrame::Bin);
     est.calibrated_bin = !a.detect_bin;
+    est.graphs = graphs;
     est.overlay_dir = Some(out.join("overlays"));
     // Loaded before the first trigger, as the daemon does before READY.
     crate::serve::worker::Estimator::preload(&mut est, 1)?;

@@ -21,7 +21,7 @@ use zerobp_core::frame::bin::BinPrior;
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::Segment;
 use zerobp_core::geometry::transform::Rigid3;
-use zerobp_pipeline::{Backend, PartModel, PipelineParams, register_segments, segment_frame};
+use zerobp_pipeline::{PartModel, PipelineParams, register_segments, segment_frame};
 
 use crate::parts::part_from_mesh;
 
@@ -93,11 +93,8 @@ pub struct EstimateArgs {
     /// on exactly the same instance clouds.
     #[arg(long)]
     export_segments: Option<PathBuf>,
-    /// Registration backend: fpfh (handcrafted), learned (ONNX fp32),
-    /// learned-int8 (static-QDQ int8 graphs) or learned-dyn8 (dynamically
-    /// quantized int8 graphs).
-    #[arg(long, default_value_t = Backend::Fpfh)]
-    backend: Backend,
+    #[command(flatten)]
+    learned: crate::cli::backend::BackendArgs,
     /// The method's tunables (TOML, any subset of `--print-params`);
     /// options given on the command line override the file.
     #[arg(long)]
@@ -106,16 +103,6 @@ pub struct EstimateArgs {
     /// options) as TOML, and exit.
     #[arg(long)]
     print_params: bool,
-    /// ONNX Runtime library (libonnxruntime.so.1.31.1); default: ORT_DYLIB_PATH,
-    /// then .venv-models (scripts/setup-models.sh), then /usr/local/lib/zerobp.
-    #[arg(long)]
-    ort_lib: Option<PathBuf>,
-    /// Manifest of the learned network's ONNX graphs.
-    #[arg(long, default_value = zerobp_learned::DEFAULT_MANIFEST)]
-    learned_manifest: PathBuf,
-    /// ONNX Runtime intra-op threads per graph.
-    #[arg(long, default_value_t = 2)]
-    ort_threads: usize,
 }
 
 impl EstimateArgs {
@@ -136,16 +123,6 @@ impl EstimateArgs {
         }
         p.budget.threads = self.threads.unwrap_or_else(crate::paths::default_threads).max(1);
         Ok(p)
-    }
-
-    /// The learned network's sessions when a learned backend was asked for.
-    fn learned_graphs(&self) -> Result<Option<std::sync::Arc<zerobp_learned::PacGraphs>>> {
-        let Some(precision) = self.backend.precision() else { return Ok(None) };
-        let options = zerobp_learned::SessionOptions { intra_threads: self.ort_threads };
-        let graphs =
-            zerobp_learned::PacGraphs::open(&self.learned_manifest, precision, self.ort_lib.as_deref(), &options)
-                .context("the learned backend (use --backend fpfh for the handcrafted one)")?;
-        Ok(Some(std::sync::Arc::new(graphs)))
     }
 
     fn out(&self) -> Result<&Path> {
@@ -254,7 +231,7 @@ fn run_single(a: &EstimateArgs, depth: &Path, params: &PipelineParams) -> Result
     };
     let out = a.out()?;
     let df = read_depth_files(depth, intr_path)?;
-    let model = part_from_mesh(cad, params, a.learned_graphs()?.as_ref())?;
+    let model = part_from_mesh(cad, params, a.learned.graphs()?.as_ref())?;
     let t = Instant::now();
     let what = depth.display().to_string();
     let (_, segs) = segment_frame(&df, &BinPrior::Detect, Some(model.diameter_m), params)
@@ -320,7 +297,7 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
         _ => chosen,
     };
     let frames: Vec<&FrameRef> = frames.into_iter().take(a.limit.unwrap_or(usize::MAX)).collect();
-    let learned = a.learned_graphs()?;
+    let learned = a.learned.graphs()?;
     let mut models: BTreeMap<u32, PartModel> = BTreeMap::new();
     let mut results = Vec::new();
     let (mut total_s, mut instances) = (0.0, 0usize);

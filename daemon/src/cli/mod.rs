@@ -3,6 +3,7 @@
 //! parses its arguments, reads and writes the files, and hands plain data to
 //! the library crates.
 
+pub mod backend;
 pub mod bench;
 pub mod bench_learned;
 pub mod cad;

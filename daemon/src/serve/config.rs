@@ -104,8 +104,9 @@ impl Default for EstimatorConfig {
     }
 }
 
+/// One: see `zerobp_learned::SessionOptions::intra_threads`.
 fn default_ort_threads() -> usize {
-    2
+    zerobp_learned::SessionOptions::default().intra_threads
 }
 
 /// Where depth frames come from.
