@@ -302,6 +302,14 @@ fn view(
     mesh.sample_surface(6000, 9).facing_camera(camera_from_model)
 }
 
+/// An L-bracket: asymmetric, 80 × 50 × 30 mm.
+fn l_bracket() -> zerobp_core::geometry::mesh::TriMesh {
+    use nalgebra::Point3;
+    use zerobp_core::geometry::mesh::TriMesh;
+    TriMesh::cuboid(Point3::new(0.0, 0.0, 0.0), Point3::new(0.08, 0.05, 0.01))
+        .merged(&TriMesh::cuboid(Point3::new(0.0, 0.0, 0.01), Point3::new(0.01, 0.05, 0.03)))
+}
+
 /// One expectation against every precision: the whole learned chain runs
 /// on a partial view and returns a proper rigid pose that explains part of
 /// the view; an instance too large for the fixed sizes is registered on a
@@ -309,14 +317,11 @@ fn view(
 #[test]
 fn registration_runs_end_to_end_at_every_precision() {
     use nalgebra::Vector3;
-    use zerobp_core::geometry::mesh::TriMesh;
     use zerobp_core::geometry::transform::Rigid3;
     use zerobp_learned::LearnedModel;
     use zerobp_learned::register::{LearnedParams, register_report};
 
-    // An L-bracket: asymmetric, 80 × 50 × 30 mm.
-    let mesh = TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.08, 0.05, 0.01))
-        .merged(&TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.01), nalgebra::Point3::new(0.01, 0.05, 0.03)));
+    let mesh = l_bracket();
     let d = mesh.diameter();
     let samples = mesh.sample_surface(20_000, 1);
     let truth = Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4));
@@ -367,14 +372,12 @@ fn registration_runs_end_to_end_at_every_precision() {
 #[test]
 fn registrations_side_by_side_match_one_after_another() {
     use nalgebra::Vector3;
-    use zerobp_core::geometry::mesh::TriMesh;
     use zerobp_core::geometry::transform::Rigid3;
     use zerobp_core::registration::pac::Registrar;
     use zerobp_learned::register::LearnedParams;
     use zerobp_learned::{LearnedModel, LearnedRegistrar};
 
-    let mesh = TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.0), nalgebra::Point3::new(0.08, 0.05, 0.01))
-        .merged(&TriMesh::cuboid(nalgebra::Point3::new(0.0, 0.0, 0.01), nalgebra::Point3::new(0.01, 0.05, 0.03)));
+    let mesh = l_bracket();
     let d = mesh.diameter();
     let samples = mesh.sample_surface(20_000, 1);
     let views: Vec<_> = [
