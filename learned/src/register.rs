@@ -549,7 +549,14 @@ pub fn register_report(
 }
 
 /// The learned network behind the registration seam: the shared sessions,
-/// one part's CAD side and the host settings.
+/// one part's CAD side and the host settings. Registrations run on the
+/// pipeline's threads like FPFH's: each graph's session sits behind its own
+/// mutex ([`PacGraphs::run`]), so one registration's host steps (pyramid,
+/// hypotheses, ICP: 57 % of its CPU) overlap another's graph runs. With one
+/// intra-op thread per graph (the default) the dev suite's learned
+/// estimates take 2.8 s per image where they took 5.0 s one at a time on 2
+/// cores, bit-identical (BENCHMARKS.md, "The learned backend on the
+/// pipeline's threads").
 #[derive(Debug)]
 pub struct LearnedRegistrar {
     pub graphs: std::sync::Arc<PacGraphs>,
@@ -572,17 +579,6 @@ impl Registrar for LearnedRegistrar {
 
     fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
         Ok(register(&self.model, scene_points, &self.graphs, &self.params)?)
-    }
-
-    /// Yes: each graph's session sits behind its own mutex
-    /// ([`PacGraphs::run`]), so registrations on the pipeline's threads
-    /// overlap one's host steps (pyramid, hypotheses, ICP: 57 % of its
-    /// CPU) with another's graph runs. With one intra-op thread per graph
-    /// (the default) the dev suite's learned estimates take 2.8 s per
-    /// image where they took 5.0 s on 2 cores, bit-identical
-    /// (BENCHMARKS.md, "The learned backend on the pipeline's threads").
-    fn concurrent(&self) -> bool {
-        true
     }
 }
 

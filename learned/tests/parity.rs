@@ -366,9 +366,9 @@ fn registration_runs_end_to_end_at_every_precision() {
     }
 }
 
-/// The learned registrar says it may run on several threads at once
-/// (`Registrar::concurrent`): registrations run side by side through the
-/// same sessions give exactly the poses they give one after another.
+/// The pipeline runs the learned registrar on several threads at once:
+/// registrations run side by side through the same sessions give exactly
+/// the poses they give one after another.
 #[test]
 fn registrations_side_by_side_match_one_after_another() {
     use nalgebra::Vector3;
@@ -393,7 +393,6 @@ fn registrations_side_by_side_match_one_after_another() {
     let params = LearnedParams::default();
     let model = LearnedModel::new(&graphs, &samples.points, &samples.normals, d, &params).expect("model side");
     let registrar = LearnedRegistrar::new(std::sync::Arc::new(graphs), model, params);
-    assert!(registrar.concurrent());
     let pose = |v: &Vec<nalgebra::Point3<f64>>| registrar.register(v).map(|r| r.camera_from_model).ok();
     let in_turn: Vec<_> = views.iter().map(pose).collect();
     assert!(in_turn.iter().all(Option::is_some), "{in_turn:?}");

@@ -295,7 +295,7 @@ pub fn pick_first(
     let pf = &params.pick_first;
     let sp = &params.second_pass;
     let budget = params.budget.max_instances + params.budget.max_second_pass;
-    let threads = if model.registrar.concurrent() { params.budget.threads } else { 1 };
+    let threads = params.budget.threads;
     let mut labels = Labels::of(df, segs);
     let unchanged = |k: usize| recalled.is_some_and(|r| r.unchanged.get(k).copied().unwrap_or(false));
     let (mut queue, mut deferred): (Vec<Waiting>, Vec<Waiting>) = (Vec::new(), Vec::new());

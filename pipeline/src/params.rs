@@ -46,8 +46,8 @@ pub struct Budget {
     pub max_instances: usize,
     /// Further registrations of the second pass (0 = first pass only).
     pub max_second_pass: usize,
-    /// Registration threads (backends that allow it; both do, the learned
-    /// one with its graphs' sessions each behind a mutex). 0 = one, the
+    /// Registration threads (either backend; the learned one's graph
+    /// sessions are each behind a mutex). 0 = one, the
     /// caller resolves "one per core".
     pub threads: usize,
     /// The smallest segment worth registering, as a fraction of the part's

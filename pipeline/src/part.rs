@@ -127,10 +127,6 @@ impl Registrar for WithFallback {
             self.fallback.register(scene_points)
         })
     }
-
-    fn concurrent(&self) -> bool {
-        self.primary.concurrent()
-    }
 }
 
 /// A part ready for registration.

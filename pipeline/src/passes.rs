@@ -786,7 +786,7 @@ pub fn register_segments(
     // Every segment may be a fragment; the largest are registered.
     let first: Vec<&[u32]> = segs.iter().map(|s| s.pixels.as_slice()).collect();
     let n_first = first.len().min(budget.max_instances);
-    let threads = if model.registrar.concurrent() { budget.threads } else { 1 };
+    let threads = budget.threads;
     let reg = |pixels: &&[u32]| register_pixels(df, pixels, model, params);
     let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first[..n_first], threads, should_stop, &reg);
     poses.resize(first.len(), None);

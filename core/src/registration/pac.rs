@@ -514,12 +514,9 @@ pub trait Registrar: Send + Sync + std::fmt::Debug {
     fn name(&self) -> &str;
     /// Registers the scene instance `scene_points` (camera frame, metres):
     /// `camera_from_model` with its inliers.
+    /// Called from several of the pipeline's threads at once (the trait is
+    /// `Sync`): a backend with state that cannot be shared guards it itself.
     fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError>;
-    /// Whether several registrations may run at once on the pipeline's
-    /// threads (a backend that cannot share its state says no).
-    fn concurrent(&self) -> bool {
-        true
-    }
 }
 
 /// A shared backend is a backend (one part's FPFH side serving both as its
@@ -531,10 +528,6 @@ impl<T: Registrar + ?Sized> Registrar for std::sync::Arc<T> {
 
     fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
         (**self).register(scene_points)
-    }
-
-    fn concurrent(&self) -> bool {
-        (**self).concurrent()
     }
 }
 
