@@ -291,6 +291,11 @@ pub struct Verify {
     /// pass), ranks below a registered one, and is picked (`pick.min_score`
     /// 0.2) only when it verifies at 0.8 or better.
     pub rescue_discount: f64,
+    /// A pose of the learned backend verifying below this score is
+    /// registered again by the part's FPFH side, and the better verified of
+    /// the two is kept (0 = never; parts on FPFH alone have no second
+    /// opinion).
+    pub second_opinion_below: f64,
 }
 
 impl Twins {
@@ -317,6 +322,7 @@ impl Default for Verify {
             rescue_starts: 14,
             rescue_fine: 4,
             rescue_discount: 0.25,
+            second_opinion_below: 0.3,
         }
     }
 }

@@ -164,6 +164,9 @@ pub struct PartModel {
     pub symmetries: Symmetries,
     /// The FPFH side, kept for the learned backend's fallback.
     fpfh: Arc<FpfhRegistrar>,
+    /// The part runs the learned backend, FPFH its fallback and second
+    /// opinion.
+    pub(crate) learned: bool,
 }
 
 impl PartModel {
@@ -213,6 +216,7 @@ impl PartModel {
             diameter_m: part.diameter_m,
             symmetries: part.symmetries.clone(),
             fpfh,
+            learned: false,
         })
     }
 
@@ -232,7 +236,15 @@ impl PartModel {
                 .map_err(|source| PartError::Learned { part: what.to_string(), source })?;
         let primary = LearnedRegistrar::new(graphs.clone(), model, params);
         self.registrar = Box::new(WithFallback { primary, fallback: self.fpfh.clone() });
+        self.learned = true;
         Ok(())
+    }
+
+    /// The backend asked again when the registrar's pose verifies poorly
+    /// ([`crate::params::Verify::second_opinion_below`]): FPFH for a part
+    /// on the learned backend, none for a part on FPFH alone.
+    pub fn second_opinion(&self) -> Option<&dyn Registrar> {
+        self.learned.then(|| self.fpfh.as_ref() as &dyn Registrar)
     }
 
     /// The backend serving this part.

@@ -23,7 +23,7 @@ use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::metrics;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
-use zerobp_core::registration::pac::{IcpStarts, RefineModel, refine_hypotheses};
+use zerobp_core::registration::pac::{IcpStarts, RefineModel, Registrar, refine_hypotheses};
 
 use crate::frame::min_segment_pixels;
 use crate::params::PipelineParams;
@@ -434,14 +434,38 @@ pub fn register_unsearched(
     params: &PipelineParams,
 ) -> Option<Unsearched> {
     let pts = pixel_points(df, pixels);
-    let r = model.registrar.register(&pts).ok()?;
-    let pose = resolve_near_symmetry(df, &pts, model, r.camera_from_model, params);
+    let first = registered(df, &pts, model.registrar.as_ref(), model, params);
+    let below = params.verify.second_opinion_below;
+    let found = match model.second_opinion() {
+        // (No pose at all: the learned backend's own fallback ran FPFH.)
+        Some(other) if first.is_some_and(|(_, _, plain)| plain < below) => {
+            let second = registered(df, &pts, other, model, params);
+            tracing::debug!(first = ?first.map(|f| f.1), second = ?second.map(|s| s.1), "second opinion");
+            match (first, second) {
+                (Some(a), Some(b)) if b.1 > a.1 => Some(b),
+                (a, _) => a,
+            }
+        }
+        _ => first,
+    };
+    let (pose, score, plain) = found?;
+    Some(Unsearched { found: (pose, score), needs_search: plain < params.verify.rescue_below })
+}
+
+/// One registration of `pts` by `registrar`, twins resolved, verified:
+/// (camera_from_model, score, plain verification score).
+fn registered(
+    df: &DepthFrame,
+    pts: &[Point3<f64>],
+    registrar: &dyn Registrar,
+    model: &PartModel,
+    params: &PipelineParams,
+) -> Option<(Rigid3, f64, f64)> {
+    let r = registrar.register(pts).ok()?;
+    let pose = resolve_near_symmetry(df, pts, model, r.camera_from_model, params);
     let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
-    Some(Unsearched {
-        found: (pose, v.score * r.inlier_fraction.sqrt()),
-        needs_search: v.score < params.verify.rescue_below,
-    })
+    Some((pose, v.score * r.inlier_fraction.sqrt(), v.score))
 }
 
 /// The measured points of `pixels` (camera frame).
@@ -1071,7 +1095,7 @@ mod tests {
     #[derive(Debug)]
     struct Answers(Rigid3);
 
-    impl zerobp_core::registration::pac::Registrar for Answers {
+    impl Registrar for Answers {
         fn name(&self) -> &str {
             "fixed"
         }
@@ -1087,6 +1111,35 @@ mod tests {
                 icp: None,
             })
         }
+    }
+
+    #[test]
+    fn a_poorly_verified_learned_pose_gets_the_fpfh_opinion_and_the_better_one_stays() {
+        let mesh = bracket();
+        let mut model = model_of(&mesh);
+        let truth = Rigid3::new(Vector3::new(0.005, -0.01, 0.42), Vector3::new(0.35, 0.2, 0.5));
+        let (df, owner) = render(&[(&mesh, truth)]);
+        let pixels: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] == 1).map(|i| i as u32).collect();
+        // What FPFH alone answers on this view.
+        let fpfh = register_unsearched(&df, &pixels, &model, &PipelineParams::default()).expect("a pose");
+        // A learned backend that answers far off the part.
+        let wrong = Rigid3::translation(0.3, 0.0, 0.0) * truth;
+        model.registrar = Box::new(Answers(wrong));
+        model.learned = true;
+        let mut params = PipelineParams::default();
+        params.verify.second_opinion_below = 0.0;
+        let alone = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
+        assert!(alone.found.1 < 0.1 && fpfh.found.1 > 0.3, "no second opinion at 0: {alone:?} {fpfh:?}");
+        params.verify.second_opinion_below = 0.3;
+        let asked = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
+        assert_eq!(asked, fpfh, "FPFH's pose verifies better and is kept");
+        // A learned pose that verifies well is not asked about.
+        model.registrar = Box::new(Answers(truth));
+        let right = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
+        assert_eq!(right.found.0, truth);
+        // A part on FPFH alone has no second opinion.
+        model.learned = false;
+        assert!(model.second_opinion().is_none());
     }
 
     #[test]
