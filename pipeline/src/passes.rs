@@ -1113,13 +1113,19 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_poorly_verified_learned_pose_gets_the_fpfh_opinion_and_the_better_one_stays() {
+    /// One bracket in view: its model, its pose, the frame and its pixels.
+    fn one_bracket() -> (PartModel, Rigid3, DepthFrame, Vec<u32>) {
         let mesh = bracket();
-        let mut model = model_of(&mesh);
+        let model = model_of(&mesh);
         let truth = Rigid3::new(Vector3::new(0.005, -0.01, 0.42), Vector3::new(0.35, 0.2, 0.5));
         let (df, owner) = render(&[(&mesh, truth)]);
         let pixels: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] == 1).map(|i| i as u32).collect();
+        (model, truth, df, pixels)
+    }
+
+    #[test]
+    fn a_poorly_verified_learned_pose_gets_the_fpfh_opinion_and_the_better_one_stays() {
+        let (mut model, truth, df, pixels) = one_bracket();
         // What FPFH alone answers on this view.
         let fpfh = register_unsearched(&df, &pixels, &model, &PipelineParams::default()).expect("a pose");
         // A learned backend that answers far off the part.
@@ -1144,11 +1150,7 @@ mod tests {
 
     #[test]
     fn a_pose_turned_in_place_is_searched_back_to_the_frame() {
-        let mesh = bracket();
-        let mut model = model_of(&mesh);
-        let truth = Rigid3::new(Vector3::new(0.005, -0.01, 0.42), Vector3::new(0.35, 0.2, 0.5));
-        let (df, owner) = render(&[(&mesh, truth)]);
-        let pixels: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] == 1).map(|i| i as u32).collect();
+        let (mut model, truth, df, pixels) = one_bracket();
         let c = truth * model.centroid;
         let about = |axis: Vector3<f64>, angle: f64| rotation_about(&axis, &c, angle) * truth;
         // Turned in the image plane; flipped over about a principal axis.
