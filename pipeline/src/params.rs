@@ -293,8 +293,8 @@ pub struct Verify {
     pub rescue_discount: f64,
     /// A pose of the learned backend verifying below this score is
     /// registered again by the part's FPFH side, and the better verified of
-    /// the two is kept (0 = never; parts on FPFH alone have no second
-    /// opinion).
+    /// the two is kept (0 = only when the network gives no pose at all;
+    /// parts on FPFH alone have no second opinion).
     pub second_opinion_below: f64,
 }
 

@@ -16,8 +16,7 @@ use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::geometry::twins::{TWIN_BLOCK, TWIN_ROW, near_symmetries, twins_from_rows};
 use zerobp_core::grasp::{Gripper, PickModel, PickParams};
 use zerobp_core::registration::pac::{
-    DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, PacResult, Precomputed, Registrar,
-    RegistrationError, fpfh_cache_version,
+    DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, Precomputed, Registrar, fpfh_cache_version,
 };
 use zerobp_learned::{LearnedModel, LearnedParams, LearnedRegistrar, PacGraphs};
 
@@ -108,32 +107,12 @@ pub enum PartError {
     Learned { part: String, source: zerobp_learned::LearnedError },
 }
 
-/// The learned network, and the FPFH backend when it fails on an instance
-/// (a segment too large for its fixed sizes, degenerate correspondences).
-#[derive(Debug)]
-struct WithFallback {
-    primary: LearnedRegistrar,
-    fallback: Arc<FpfhRegistrar>,
-}
-
-impl Registrar for WithFallback {
-    fn name(&self) -> &str {
-        self.primary.name()
-    }
-
-    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
-        self.primary.register(scene_points).or_else(|e| {
-            tracing::debug!(error = %e, "learned registration failed, using FPFH");
-            self.fallback.register(scene_points)
-        })
-    }
-}
-
 /// A part ready for registration.
 #[derive(Debug)]
 pub struct PartModel {
     /// The backend chosen at load: FPFH, or the learned network with FPFH
-    /// as its per-instance fallback.
+    /// as its per-instance fallback and second opinion
+    /// ([`PartModel::second_opinion`]).
     pub registrar: Box<dyn Registrar>,
     /// Fine points and normals in the model frame, metres: for verification
     /// and overlays.
@@ -234,13 +213,14 @@ impl PartModel {
         let model =
             LearnedModel::with_cache(graphs, part.samples, part.normals, part.diameter_m, &params, part.descriptors)
                 .map_err(|source| PartError::Learned { part: what.to_string(), source })?;
-        let primary = LearnedRegistrar::new(graphs.clone(), model, params);
-        self.registrar = Box::new(WithFallback { primary, fallback: self.fpfh.clone() });
+        self.registrar = Box::new(LearnedRegistrar::new(graphs.clone(), model, params));
         self.learned = true;
         Ok(())
     }
 
-    /// The backend asked again when the registrar's pose verifies poorly
+    /// The backend asked again when the registrar gives no pose (a segment
+    /// too large for the network's fixed sizes, degenerate correspondences)
+    /// or one that verifies poorly
     /// ([`crate::params::Verify::second_opinion_below`]): FPFH for a part
     /// on the learned backend, none for a part on FPFH alone.
     pub fn second_opinion(&self) -> Option<&dyn Registrar> {

@@ -23,7 +23,7 @@ use zerobp_core::geometry::symmetry::rotation_about;
 use zerobp_core::geometry::transform::Rigid3;
 use zerobp_core::metrics;
 use zerobp_core::registration::icp::{IcpParams, PlaneTarget, icp_point_to_plane};
-use zerobp_core::registration::pac::{IcpStarts, RefineModel, Registrar, refine_hypotheses};
+use zerobp_core::registration::pac::{IcpStarts, RefineModel, Registrar, RegistrationError, refine_hypotheses};
 
 use crate::frame::min_segment_pixels;
 use crate::params::PipelineParams;
@@ -435,18 +435,17 @@ pub fn register_unsearched(
 ) -> Option<Unsearched> {
     let pts = pixel_points(df, pixels);
     let first = registered(df, &pts, model.registrar.as_ref(), model, params);
-    let below = params.verify.second_opinion_below;
-    let found = match model.second_opinion() {
-        // (No pose at all: the learned backend's own fallback ran FPFH.)
-        Some(other) if first.is_some_and(|(_, _, plain)| plain < below) => {
-            let second = registered(df, &pts, other, model, params);
-            tracing::debug!(first = ?first.map(|f| f.1), second = ?second.map(|s| s.1), "second opinion");
-            match (first, second) {
-                (Some(a), Some(b)) if b.1 > a.1 => Some(b),
-                (a, _) => a,
-            }
+    let found = match (model.second_opinion(), first) {
+        (Some(other), Err(e)) => {
+            tracing::debug!(error = %e, "learned registration failed, using FPFH");
+            registered(df, &pts, other, model, params).ok()
         }
-        _ => first,
+        (Some(other), Ok(a)) if a.2 < params.verify.second_opinion_below => {
+            let second = registered(df, &pts, other, model, params).ok();
+            tracing::debug!(first = a.1, second = ?second.map(|s| s.1), "second opinion");
+            Some(second.filter(|b| b.1 > a.1).unwrap_or(a))
+        }
+        (_, first) => first.ok(),
     };
     let (pose, score, plain) = found?;
     Some(Unsearched { found: (pose, score), needs_search: plain < params.verify.rescue_below })
@@ -460,12 +459,12 @@ fn registered(
     registrar: &dyn Registrar,
     model: &PartModel,
     params: &PipelineParams,
-) -> Option<(Rigid3, f64, f64)> {
-    let r = registrar.register(pts).ok()?;
+) -> Result<(Rigid3, f64, f64), RegistrationError> {
+    let r = registrar.register(pts)?;
     let pose = resolve_near_symmetry(df, pts, model, r.camera_from_model, params);
     let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
-    Some((pose, v.score * r.inlier_fraction.sqrt(), v.score))
+    Ok((pose, v.score * r.inlier_fraction.sqrt(), v.score))
 }
 
 /// The measured points of `pixels` (camera frame).
@@ -1102,14 +1101,26 @@ mod tests {
         fn register(
             &self,
             pts: &[Point3<f64>],
-        ) -> Result<zerobp_core::registration::pac::PacResult, zerobp_core::registration::pac::RegistrationError>
-        {
+        ) -> Result<zerobp_core::registration::pac::PacResult, RegistrationError> {
             Ok(zerobp_core::registration::pac::PacResult {
                 camera_from_model: self.0,
                 inliers: pts.len(),
                 inlier_fraction: 1.0,
                 icp: None,
             })
+        }
+    }
+
+    /// A backend that gives no pose.
+    #[derive(Debug)]
+    struct Fails;
+
+    impl Registrar for Fails {
+        fn name(&self) -> &str {
+            "fails"
+        }
+        fn register(&self, _: &[Point3<f64>]) -> Result<zerobp_core::registration::pac::PacResult, RegistrationError> {
+            Err("no pose".into())
         }
     }
 
@@ -1139,6 +1150,12 @@ mod tests {
         params.verify.second_opinion_below = 0.3;
         let asked = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
         assert_eq!(asked, fpfh, "FPFH's pose verifies better and is kept");
+        // A learned backend that gives no pose falls back to FPFH, at 0 too.
+        model.registrar = Box::new(Fails);
+        params.verify.second_opinion_below = 0.0;
+        let fallen = register_unsearched(&df, &pixels, &model, &params).expect("FPFH's pose");
+        assert_eq!(fallen, fpfh);
+        params.verify.second_opinion_below = 0.3;
         // A learned pose that verifies well is not asked about.
         model.registrar = Box::new(Answers(truth));
         let right = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
