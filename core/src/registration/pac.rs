@@ -554,6 +554,19 @@ impl Registrar for FpfhRegistrar {
 /// [`KdTree3::with_nearest_grid`] of this margin answer every one.
 pub const ICP_REACH_FRAC: f64 = 0.15;
 
+/// The coarse pass of [`refine_hypotheses`] ends when a step rotates less
+/// than this (radians) and moves less than [`COARSE_MIN_STEP_M`]. It only
+/// has to bring each start into its basin and rank it; the starts it keeps
+/// are settled by the fine pass to [`IcpParams::for_diameter`]'s 10⁻⁴ rad
+/// and 10 µm. At those tolerances the coarse pass was most of a
+/// registration's ICP (dev scene 1, FPFH: 3 154 coarse runs of 14.8
+/// iterations on average against 921 fine runs of 5.0); at these the dev
+/// suite's AR is the same, in less time (BENCHMARKS.md, "The coarse ICP
+/// pass stops sooner").
+pub const COARSE_MIN_STEP_RAD: f64 = 1e-3;
+/// See [`COARSE_MIN_STEP_RAD`]: 0.1 mm.
+pub const COARSE_MIN_STEP_M: f64 = 1e-4;
+
 /// The model side of [`refine_hypotheses`]: fine points and normals in the
 /// centred model frame, and the k-d tree over those points.
 #[derive(Debug, Clone, Copy)]
@@ -599,6 +612,8 @@ pub fn refine_hypotheses(
     let icp_coarse = IcpParams {
         max_correspondence_m: ICP_REACH_FRAC * diameter_m,
         kernel: crate::registration::icp::RobustKernel::Huber { scale_m: thr },
+        min_step_rotation_rad: COARSE_MIN_STEP_RAD,
+        min_step_translation_m: COARSE_MIN_STEP_M,
         ..icp_params
     };
     let tight = 0.5 * voxel_m;
