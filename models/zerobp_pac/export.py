@@ -286,7 +286,7 @@ def main(argv=None):
         "io_spec": "models/IO.md",
         "opset": opset,
         "training_commit": state.get("commit", "unknown"),
-        "training_iterations": state.get("iter"),
+        "training_iterations": state.get("total_iter", state.get("iter")),
         "params": sum(p.numel() for p in net.parameters()),
         "sizes": {"scene": cfg["export"]["scene_sizes"], "model": cfg["export"]["model_sizes"]},
         "pyramid": {"first_voxel_frac": flat["first_voxel_frac"], "radius_factor": flat["radius_factor"],

@@ -101,6 +101,12 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=None, help="override train.iters (smoke tests)")
     ap.add_argument("--stop-after", type=int, default=None, help="stop after this many iterations this run")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--init", default=None,
+                    help="weights to start from when <out>/last.pt does not exist (e.g. the committed "
+                         "models/checkpoints/pac_small.pt): training adds up over runs and machines; "
+                         "the optimiser and the schedule start afresh")
+    ap.add_argument("--minutes", type=float, default=None,
+                    help="stop (and checkpoint) once this run has trained this many minutes of wall time")
     args = ap.parse_args(argv)
     cfg, flat = load_config(args.config)
     root = args.root or os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
@@ -140,6 +146,7 @@ def main(argv=None):
     opt = torch.optim.AdamW(net.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
     it, epoch, best = 0, 0, None
     history = []
+    init_from = None
     ck = os.path.join(out, "last.pt")
     if os.path.exists(ck) and not args.fresh:
         state = torch.load(ck, map_location="cpu", weights_only=False)
@@ -147,9 +154,22 @@ def main(argv=None):
         opt.load_state_dict(state["opt"])
         it, epoch, history = state["iter"], state["epoch"], state.get("history", [])
         best = state.get("best")
+        init_from = state.get("init_from")
         gen.set_state(state["gen"])
         if rank == 0:
             print(f"resumed from {ck} at iteration {it}", flush=True)
+    elif args.init:
+        if not os.path.exists(args.init):
+            raise SystemExit(f"train: --init {args.init}: no such checkpoint (models/checkpoints/ holds the "
+                             f"shipped network's weights; zerobp_pac.recover makes them from its graphs)")
+        state = torch.load(args.init, map_location="cpu", weights_only=False)
+        try:
+            net.load_state_dict(state["model"])
+        except RuntimeError as e:
+            raise SystemExit(f"train: --init {args.init} does not fit this config's network: {e}")
+        init_from = dict(path=args.init, iter=state.get("iter"), total=state.get("total_iter", state.get("iter")))
+        if rank == 0:
+            print(f"initialised from {args.init} (trained {init_from['total']} steps before)", flush=True)
     n_params = sum(p.numel() for p in net.parameters())
     if rank == 0:
         print(f"train instances {len(ds)}, val instances {len(vds)}, params {n_params}", flush=True)
@@ -157,8 +177,10 @@ def main(argv=None):
     def save(tag="last"):
         if rank != 0:
             return
+        total = it + ((init_from or {}).get("total") or 0)
         state = dict(model=net.state_dict(), opt=opt.state_dict(), iter=it, epoch=epoch, history=history, best=best,
-                     gen=gen.get_state(), config=cfg, commit=git_commit(root), params=n_params)
+                     gen=gen.get_state(), config=cfg, commit=git_commit(root), params=n_params,
+                     init_from=init_from, total_iter=total)
         tmp = os.path.join(out, f"{tag}.pt.tmp")
         torch.save(state, tmp)
         os.replace(tmp, os.path.join(out, f"{tag}.pt"))
@@ -168,7 +190,24 @@ def main(argv=None):
             return tc["lr"] * (i + 1) / tc["warmup_iters"]
         return tc["lr"] * 0.5 * (1 + math.cos(math.pi * min(1.0, i / tc["iters"]))) + 1e-6
 
+    def validate_and_save():
+        nonlocal best, t_ck
+        v = validate(net, vds, vcache, cfg, flat, dcfg["val_instances"])
+        v["iter"] = it
+        history.append(v)
+        print("val " + json.dumps(v), flush=True)
+        if best is None or v["rr_adds"] + v["inlier_ratio"] > best["rr_adds"] + best["inlier_ratio"]:
+            best = v
+            save("best")
+        save()
+        t_ck = time.time()
+
     t_ck = time.time()
+    if init_from is not None and not history and rank == 0:
+        # The starting weights' own validation: best.pt is replaced only by
+        # a step that does better than what training started from.
+        print("validating the starting weights", flush=True)
+        validate_and_save()
     t0, it0, run_count = time.time(), it, 0
     loss_avg = None
     acc_n = 0
@@ -218,20 +257,27 @@ def main(argv=None):
             print(f"iter {it}/{tc['iters']} loss {loss_avg:.4f} inlier {st['inlier_ratio']:.2f} "
                   f"lr {lr_at(it):.2e} {ips:.2f} it/s eta {eta / 3600:.1f} h", flush=True)
         if rank == 0 and it % tc["val_every"] == 0:
-            v = validate(net, vds, vcache, cfg, flat, dcfg["val_instances"])
-            v["iter"] = it
-            history.append(v)
-            print("val " + json.dumps(v), flush=True)
-            if best is None or v["rr_adds"] + v["inlier_ratio"] > best["rr_adds"] + best["inlier_ratio"]:
-                best = v
-                save("best")
-            save()
-            t_ck = time.time()
+            validate_and_save()
         if time.time() - t_ck > 60 * tc["checkpoint_minutes"]:
             save()
             t_ck = time.time()
         if args.stop_after and run_count >= args.stop_after:
             break
+        if args.minutes is not None:
+            out_of_time = time.time() - t0 > 60 * args.minutes
+            if ddp:  # every rank stops at the same step (rank 0's clock), or the all-reduce hangs
+                import torch.distributed as dist
+                flag = torch.tensor([float(out_of_time)], device=device)
+                dist.broadcast(flag, 0)
+                out_of_time = bool(flag.item())
+            if out_of_time:
+                if rank == 0:
+                    print(f"time budget of {args.minutes:g} min reached", flush=True)
+                break
+    if rank == 0 and args.minutes is not None and run_count > 0 and (not history or history[-1]["iter"] != it):
+        # A timed run (a burst on a lent machine) ends validated, so that
+        # best.pt holds the better of what it started from and reached.
+        validate_and_save()
     save()
     if rank == 0:
         print(f"stopped at iteration {it}; checkpoint {ck}", flush=True)
