@@ -121,22 +121,21 @@ def main(argv=None):
         synth(binary, os.path.join(data, "train"), args.parts, 0, args.images, 11, args.threads)
         + synth(binary, os.path.join(data, "val"), args.val_parts, 100000, 2, 12345, args.threads), 1)
 
-    # The burst's config: the committed one with this burst's paths.
-    cfg_text = open(args.config).read()
-    lines = []
-    for ln in cfg_text.splitlines():
+    # The burst's config: the committed one with this burst's paths (each
+    # key below stands once in it, whatever its section).
+    sets = {"train": f'"{os.path.join(data, "train")}"', "val": f'"{os.path.join(data, "val")}"',
+            "out": f'"{run}"', "threads": str(args.threads)}
+    if args.val_instances is not None:
+        sets["val_instances"] = str(args.val_instances)
+    lines, found = [], set()
+    for ln in open(args.config).read().splitlines():
         key = ln.split("=", 1)[0].strip()
-        if key == "train" and ln.lstrip().startswith("train"):
-            ln = f'train = "{os.path.join(data, "train")}"'
-        elif key == "val" and ln.lstrip().startswith("val ="):
-            ln = f'val = "{os.path.join(data, "val")}"'
-        elif key == "out":
-            ln = f'out = "{run}"'
-        elif key == "threads":
-            ln = f"threads = {args.threads}"
-        elif key == "val_instances" and args.val_instances is not None:
-            ln = f"val_instances = {args.val_instances}"
+        if "=" in ln and key in sets:
+            ln = f"{key} = {sets[key]}"
+            found.add(key)
         lines.append(ln)
+    if found != set(sets):
+        raise SystemExit(f"burst: {args.config} has no {', '.join(sorted(set(sets) - found))} key to set")
     cfg_path = os.path.join(args.work, "burst.toml")
     with open(cfg_path, "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from onnx import numpy_helper
 
 from . import data as D
+from .bounds import rel_err
 from .export import PA_IN, PA_OUT, golden_entry, pad_rows_np, padded_backbone_inputs
 from .model import PALayer
 from .pipeline import directions, top_k_pose
@@ -54,10 +55,6 @@ OBJ_MUL = 0x1000_0000_01B3
 MASK64 = (1 << 64) - 1
 TOL_FP32 = 2e-4       # IO.md: onnxruntime fp32 vs PyTorch, max |d| / max(1, max |ref|)
 TOL_REPRO = 1e-5      # reproduction of the committed PyTorch tensors (measured ~1e-6)
-
-
-def rel_err(a, b):
-    return float(np.abs(a - b).max() / max(1.0, float(np.abs(b).max())))
 
 
 def load(golden, spec):

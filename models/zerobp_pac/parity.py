@@ -28,7 +28,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from .bounds import INT8_DESC_COS_MIN
+from .bounds import INT8_DESC_COS_MIN, rel_err
 from .export import (chain_inputs, graph_inputs, graph_names, io_names, padded_backbone_inputs, torch_outputs,
                      calibration_pairs, pad_rows_np)
 from .model import PACNet
@@ -53,10 +53,6 @@ def session(path, threads=1):
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-
-
-def rel_err(a, b):
-    return float(np.abs(a - b).max() / max(1.0, float(np.abs(b).max())))
 
 
 def ort_chain(sess, inst, scene, model, cfg, flat, verts, timing=None):

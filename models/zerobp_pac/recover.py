@@ -21,7 +21,6 @@ golden tolerance, or nothing is written.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -31,8 +30,9 @@ import onnx
 import torch
 from onnx import numpy_helper
 
+from .bounds import rel_err
 from .check_golden import TOL_FP32, load
-from .export import torch_outputs
+from .export import sha256, torch_outputs
 from .model import PACNet
 from .train import load_config
 
@@ -125,7 +125,7 @@ def recover_graph(path, module_prefix, graph_prefix, want, fixed):
             continue
         if a is None:
             raise RecoverError(f"{base}: no weight for {module_prefix}{name} ({graph_prefix}{name})")
-        if tuple(a.shape) != tuple(ref.shape) and a.size != ref.numel():
+        if a.size != ref.numel():
             raise RecoverError(f"{base}: {graph_prefix}{name} holds {a.shape}, the network wants {tuple(ref.shape)}")
         out[module_prefix + name] = torch.from_numpy(np.array(a)).reshape(ref.shape).to(ref.dtype)
     return out
@@ -159,13 +159,8 @@ def check(net, golden):
         feed = {k: load(golden, s) for k, s in spec["inputs"].items()}
         want = [load(golden, s) for s in spec["outputs"].values()]
         outs = torch_outputs(net, g, feed)
-        errs[g] = max(float(np.abs(o - w).max()) / max(1.0, float(np.abs(w).max())) for o, w in zip(outs, want))
+        errs[g] = max(rel_err(o, w) for o, w in zip(outs, want))
     return errs
-
-
-def sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
 
 
 def main(argv=None):
