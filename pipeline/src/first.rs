@@ -405,6 +405,18 @@ pub fn pick_first(
         registrations += results.iter().filter(|r| r.is_some()).count();
         let mut fresh: Vec<(Rigid3, f64, Vec<u32>)> = Vec::new();
         for (wt, r) in wave.into_iter().zip(results) {
+            if let Some(u) = &r {
+                tracing::debug!(
+                    top_m = wt.prior.top_m,
+                    exposure = wt.prior.exposure,
+                    size = wt.prior.size,
+                    walls = wt.prior.walls,
+                    prior = wt.prior.prior,
+                    derived = wt.derived,
+                    score = u.found.1,
+                    "pick-first registered"
+                );
+            }
             if let Some(u) = r.filter(|u| u.needs_search) {
                 to_search.push((wt.seg.pixels.clone(), u.found));
             }
