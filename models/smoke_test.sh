@@ -3,7 +3,8 @@
 # iterations (and a resume), export to ONNX, static + dynamic int8
 # quantization, parity checks; plus the Python pyramid against the
 # committed golden file, the committed checkpoint against the shipped
-# graphs, and two tiny training bursts (models/gpu_burst.sh) on the CPU.
+# graphs, two tiny training bursts (models/gpu_burst.sh) on the CPU, and
+# the positional-encoding ablation's commands, tiny.
 # Takes ~2 minutes on 2 cores (venv present).
 # Usage: models/smoke_test.sh   (from anywhere; creates the venv if needed)
 set -euo pipefail
@@ -83,6 +84,39 @@ grep -qx 'models/manifest.json' "$WORK/burst-files.txt"
 models/gpu_burst.sh run "${burst[@]}" --iters 6 2>&1 | { grep -v -e '^WARNING' -e 'Warning' -e 'warn(' || true; }
 grep -q "resumed from .* at iteration 4" "$WORK/burst-out/train.log"
 "$PY" -c 'import json,sys; s=json.load(open(sys.argv[1])); assert s["iterations_this_run_end"] == 6, s' "$WORK/burst-out/burst.json"
+
+echo "== the positional-encoding ablation (zerobp_pac.ablation), tiny: coord and none from scratch, scored with the shipped weights"
+abl=(--work "$WORK/abl" --config "$WORK/smoke.toml")
+for v in coord none; do
+  "$PY" -m zerobp_pac.ablation train --variant "$v" --iters 4 "${abl[@]}" > "$WORK/abl-$v.log"
+  grep -q "^val " "$WORK/abl-$v.log"
+done
+"$PY" -m zerobp_pac.ablation eval --dataset "$WORK/val" --instances 3 --shipped models/checkpoints/pac_small.pt \
+    "${abl[@]}" | tee "$WORK/abl-eval.log"
+"$PY" - "$WORK/abl/ablation.json" <<'PY'
+import json, sys, torch
+from zerobp_pac.model import PALayer
+r = json.load(open(sys.argv[1]))["results"]
+assert {"coord", "none", "shipped", "shipped, reweighting off"} <= set(r), sorted(r)
+assert r["coord"]["pe"] == "coord" and r["none"]["pe"] == "none" and r["shipped"]["pe"] == "direction", r
+# The reweighting must change the attention: the same layer with it off gives other features.
+torch.manual_seed(0)
+layer = PALayer(16, 2, 32).eval()
+f_s, f_o = torch.randn(5, 16), torch.randn(7, 16)
+v_s, v_o = torch.nn.functional.normalize(torch.randn(5, 3), dim=1), torch.nn.functional.normalize(torch.randn(7, 3), dim=1)
+with torch.no_grad():
+    on = layer(f_s, f_o, v_s, v_o, torch.ones(5), torch.ones(7))[2]
+    layer.factor = False
+    off = layer(f_s, f_o, v_s, v_o, torch.ones(5), torch.ones(7))[2]
+assert (on - off).abs().max() > 1e-3, "the position-aware factor no longer changes the similarities"
+print("ok: ablation rows present; the reweighting changes the similarities")
+PY
+sed 's/^pe = .*/pe = "coord"/' "$WORK/smoke.toml" > "$WORK/coord.toml"
+if "$PY" -m zerobp_pac.export --config "$WORK/coord.toml" --checkpoint "$WORK/abl/coord/run/last.pt" \
+    --out "$WORK/art-coord" --golden "$WORK/golden-coord" > "$WORK/export-coord.log" 2>&1; then
+  echo "an ablation variant (net.pe = coord) was exported: the Rust host would feed it directions" >&2; exit 1
+fi
+grep -q 'only net.pe = "direction" exports' "$WORK/export-coord.log"
 
 if [[ -f models/manifest.json && -f models/golden/io/golden.json ]]; then
   echo "== committed artifacts vs committed golden I/O"

@@ -127,18 +127,8 @@ def main(argv=None):
             "out": f'"{run}"', "threads": str(args.threads)}
     if args.val_instances is not None:
         sets["val_instances"] = str(args.val_instances)
-    lines, found = [], set()
-    for ln in open(args.config).read().splitlines():
-        key = ln.split("=", 1)[0].strip()
-        if "=" in ln and key in sets:
-            ln = f"{key} = {sets[key]}"
-            found.add(key)
-        lines.append(ln)
-    if found != set(sets):
-        raise SystemExit(f"burst: {args.config} has no {', '.join(sorted(set(sets) - found))} key to set")
     cfg_path = os.path.join(args.work, "burst.toml")
-    with open(cfg_path, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    T.rewrite_config(args.config, cfg_path, sets, "burst")
 
     minutes = (deadline - time.time()) / 60 - args.export_minutes
     if minutes <= 0.05:

@@ -203,14 +203,28 @@ class DirEmbed(nn.Module):
         return self.l2(torch.relu(self.l1(v)))
 
 
+PE_MODES = ("direction", "coord", "none")
+
+
 class PALayer(nn.Module):
     """Bidirectional position-aware cross-attention (shared weights for the
-    two directions, both from the layer's input features)."""
+    two directions, both from the layer's input features).
 
-    def __init__(self, d=128, heads=4, ffn=256):
+    `pe` is the positional encoding (the paper's ablation, Table 4):
+    "direction" (the method: unit vectors from the object centre, embedded
+    and added to the features, their cosine reweighting the attention),
+    "coord" (centred 3D coordinates per diameter, embedded and added, plain
+    attention) or "none" (plain cross-attention on the features). `factor`
+    switches the reweighting (v_s·v_o + 1)/2 off at inference on the same
+    weights (direction only)."""
+
+    def __init__(self, d=128, heads=4, ffn=256, pe="direction"):
         super().__init__()
-        self.d, self.h = d, heads
-        self.embed = DirEmbed(d)
+        if pe not in PE_MODES:
+            raise ValueError(f"net.pe = {pe!r}: one of {', '.join(PE_MODES)}")
+        self.d, self.h, self.pe = d, heads, pe
+        self.factor = pe == "direction"
+        self.embed = DirEmbed(d) if pe != "none" else None
         self.wq = Linear(d, d)
         self.wk = Linear(d, d)
         self.wv = Linear(d, d)
@@ -220,14 +234,19 @@ class PALayer(nn.Module):
     def attend(self, fa, va, fb, vb, valid_b):
         ma, mb = fa.shape[0], fb.shape[0]
         dh = self.d // self.h
-        q = self.wq(fa + self.embed(va))
-        k = self.wk(fb + self.embed(vb))
+        if self.embed is not None:
+            q = self.wq(fa + self.embed(va))
+            k = self.wk(fb + self.embed(vb))
+        else:
+            q, k = self.wq(fa), self.wk(fb)
         v = self.wv(fb)
         qh = q.reshape(ma, self.h, dh).transpose(0, 1)  # [h,ma,dh]
         kh = k.reshape(mb, self.h, dh).transpose(0, 1)
         vh = v.reshape(mb, self.h, dh).transpose(0, 1)
-        a_cos = (torch.matmul(va, vb.transpose(0, 1)) + 1.0) * 0.5  # [ma,mb]
-        logits = torch.matmul(qh, kh.transpose(1, 2)) * (1.0 / math.sqrt(dh)) * a_cos.unsqueeze(0)
+        logits = torch.matmul(qh, kh.transpose(1, 2)) * (1.0 / math.sqrt(dh))
+        if self.factor:
+            a_cos = (torch.matmul(va, vb.transpose(0, 1)) + 1.0) * 0.5  # [ma,mb]
+            logits = logits * a_cos.unsqueeze(0)
         logits = logits + (valid_b - 1.0).reshape(1, 1, mb) * 1e4
         att = torch.softmax(logits, dim=-1)
         av = torch.matmul(att, vh).transpose(0, 1).reshape(ma, self.d)
@@ -247,13 +266,13 @@ class FineEmbed(nn.Module):
     """Fine level: features + embedding of the direction vectors, a residual
     MLP, L2-normalised (no cross-attention, as in the paper)."""
 
-    def __init__(self, d=64, hidden=128):
+    def __init__(self, d=64, hidden=128, pe="direction"):
         super().__init__()
-        self.embed = DirEmbed(d)
+        self.embed = DirEmbed(d) if pe != "none" else None
         self.mlp = nn.Sequential(Linear(d, hidden), nn.ReLU(), Linear(hidden, d))
 
     def forward(self, feats_f, dir_f):
-        x = feats_f + self.embed(dir_f)
+        x = feats_f + self.embed(dir_f) if self.embed is not None else feats_f
         return F.normalize(x + self.mlp(x), dim=1, eps=1e-8)
 
 
@@ -262,6 +281,9 @@ class PACNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.backbone = Backbone(cfg)
-        self.layers = nn.ModuleList([PALayer(cfg["d_coarse"], cfg["heads"], cfg["ffn"]) for _ in range(cfg["pa_layers"])])
-        self.fine = FineEmbed(cfg["d_fine"], cfg["fine_hidden"])
+        pe = cfg.get("pe", "direction")
+        self.pe = pe
+        self.layers = nn.ModuleList(
+            [PALayer(cfg["d_coarse"], cfg["heads"], cfg["ffn"], pe) for _ in range(cfg["pa_layers"])])
+        self.fine = FineEmbed(cfg["d_fine"], cfg["fine_hidden"], pe)
         self.dustbin = nn.Parameter(torch.tensor(1.0))

@@ -59,6 +59,19 @@ def directions(p_s, q_o, R, t):
     return vs, vo
 
 
+def encodings(p_s, q_o, R, t, pe, diameter):
+    """The positional encodings of both sides under the pose (R, t):
+    directions from the centre (the method), or, for the ablation, the
+    centred coordinates per radius ("coord") or nothing ("none": zeros,
+    which the network does not read)."""
+    if pe == "direction":
+        return directions(p_s, q_o, R, t)
+    if pe == "coord":
+        r = 0.5 * diameter
+        return ((p_s.double() - t[None]) / r).float(), ((q_o.double() @ R.T) / r).float()
+    return torch.zeros(len(p_s), 3), torch.zeros(len(q_o), 3)
+
+
 def random_rotation(max_angle, gen):
     axis = torch.randn(3, generator=gen, dtype=torch.float64)
     axis = axis / axis.norm()
@@ -202,7 +215,7 @@ def forward_pair(net, scene: Side, model: Side, R, t, diameter, cfg, gen, train=
         if train and torch.rand(1, generator=gen).item() < cfg["gt_pose_prob"]:
             Ru = random_rotation(math.radians(cfg["gt_pose_rot_deg"]), gen) @ gt.R
             tu = gt.t + torch.randn(3, generator=gen, dtype=torch.float64) * cfg["gt_pose_trans_frac"] * diameter
-        vs, vo = directions(gt.p2, gt.q2, Ru, tu)
+        vs, vo = encodings(gt.p2, gt.q2, Ru, tu, net.pe, diameter)
         fs, fo, sim = layer(fs, fo, vs.to(dev), vo.to(dev), valid_s, valid_o)
         ns, no = F.normalize(fs, dim=1), F.normalize(fo, dim=1)
         coarse(ns, no, 1.0 if li == n_layers - 1 else w_inter)
@@ -212,7 +225,7 @@ def forward_pair(net, scene: Side, model: Side, R, t, diameter, cfg, gen, train=
     if train and torch.rand(1, generator=gen).item() < cfg["gt_pose_prob"]:
         Rf = random_rotation(math.radians(cfg["fine_pose_rot_deg"]), gen) @ gt.R
         tf = gt.t + torch.randn(3, generator=gen, dtype=torch.float64) * cfg["fine_pose_trans_frac"] * diameter
-    vfs, vfo = directions(gt.p0, gt.q0, Rf, tf)
+    vfs, vfo = encodings(gt.p0, gt.q0, Rf, tf, net.pe, diameter)
     df_s = net.fine(ff_s, vfs.to(dev)).cpu()
     df_o = net.fine(ff_o, vfo.to(dev)).cpu()
     ov = gt.overlap

@@ -36,6 +36,23 @@ def load_config(path):
     return cfg, flat
 
 
+def rewrite_config(src, dst, sets, who):
+    """Writes `src` to `dst` with each key of `sets` given its value (TOML
+    text); every key stands once in the config, whatever its section, and a
+    key it lacks is an error naming it."""
+    lines, found = [], set()
+    for ln in open(src).read().splitlines():
+        key = ln.split("=", 1)[0].strip()
+        if "=" in ln and key in sets:
+            ln = f"{key} = {sets[key]}"
+            found.add(key)
+        lines.append(ln)
+    if found != set(sets):
+        raise SystemExit(f"{who}: {src} has no {', '.join(sorted(set(sets) - found))} key to set")
+    with open(dst, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
 def git_commit(root):
     try:
         return subprocess.check_output(["git", "-C", root, "rev-parse", "HEAD"], text=True).strip()
