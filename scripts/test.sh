@@ -9,4 +9,4 @@ cd "$(dirname "$0")/.."
 scripts/setup.sh
 scripts/setup-models.sh      # .venv-models: torch, onnx, onnxruntime 1.31.1 (whose library ort loads)
 cargo test --workspace --locked
-models/smoke_test.sh         # training, resume, export, int8, parity, the committed checkpoint, two bursts
+models/smoke_test.sh         # training, resume, export, int8, parity, the committed checkpoint, two bursts, the ablation

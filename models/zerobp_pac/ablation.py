@@ -22,8 +22,8 @@ the reweighting switched off at inference on the same weights.
   python -m zerobp_pac.ablation train --variant coord --work W --iters 2000
   python -m zerobp_pac.ablation eval --work W --dataset target/val-suite
 
-`train` resumes from W/<variant>/run/last.pt; `eval` prints a markdown
-table and writes W/ablation.json.
+`train` resumes from W/<variant>[-seed<N>]/run/last.pt; `eval` scores
+every variant under W, prints a markdown table and writes W/ablation.json.
 """
 from __future__ import annotations
 
@@ -64,11 +64,6 @@ def train(args):
     T.rewrite_config(args.config, cfg_path, sets, "ablation")
     say(f"{name}: {args.iters} steps from scratch, config {cfg_path}")
     T.main(["--config", cfg_path])
-
-
-def symmetric_parts(root):
-    info = json.load(open(os.path.join(root, "models", "models_info.json")))
-    return {int(k) for k, v in info.items() if v.get("symmetries_discrete") or v.get("symmetries_continuous")}
 
 
 def score(net, ds, cache, cfg, flat, idx, sym, label):
@@ -115,7 +110,7 @@ def evaluate(args):
     if len(ds) == 0:
         raise SystemExit(f"ablation: {args.dataset} has no instance visible enough to score")
     cache = T.SideCache(ds)
-    sym = symmetric_parts(args.dataset)
+    sym = ds.symmetric
     idx = np.linspace(0, len(ds) - 1, min(args.instances, len(ds))).astype(int)
     say(f"{args.dataset}: {len(ds)} instances, scoring {len(idx)}; ADD-S for parts {sorted(sym)}, ADD for the rest")
     results = {}

@@ -223,6 +223,9 @@ class BopDataset:
         self.min_visib, self.min_pixels, self.model_samples = min_visib, min_pixels, model_samples
         info = _read_json(os.path.join(root, "models", "models_info.json"))
         self.diam = {int(k): v["diameter"] * 1e-3 for k, v in info.items()}
+        # Parts whose models_info.json lists symmetries: ADD-S scores them.
+        self.symmetric = {int(k) for k, v in info.items()
+                          if v.get("symmetries_discrete") or v.get("symmetries_continuous")}
         self.items = []
         sdir = os.path.join(root, split)
         for scene in sorted(os.listdir(sdir)):

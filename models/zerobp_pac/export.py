@@ -230,11 +230,11 @@ def main(argv=None):
     for k in ("train", "val"):
         if not os.path.isabs(cfg["data"][k]):
             cfg["data"][k] = os.path.join(root, cfg["data"][k])
-    if flat.get("pe", "direction") != "direction":
-        raise SystemExit(f"export: {args.config} sets net.pe = {flat['pe']!r}, an ablation variant; the Rust host "
+    net = PACNet(flat)
+    if net.pe != "direction":
+        raise SystemExit(f"export: {args.config} sets net.pe = {net.pe!r}, an ablation variant; the Rust host "
                          f"feeds the graphs directions, so only net.pe = \"direction\" exports")
     state = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    net = PACNet(flat)
     net.load_state_dict(state["model"])
     net.eval()
     os.makedirs(args.out, exist_ok=True)

@@ -213,7 +213,7 @@ class PALayer(nn.Module):
     `pe` is the positional encoding (the paper's ablation, Table 4):
     "direction" (the method: unit vectors from the object centre, embedded
     and added to the features, their cosine reweighting the attention),
-    "coord" (centred 3D coordinates per diameter, embedded and added, plain
+    "coord" (centred 3D coordinates per radius, embedded and added, plain
     attention) or "none" (plain cross-attention on the features). `factor`
     switches the reweighting (v_s·v_o + 1)/2 off at inference on the same
     weights (direction only)."""
@@ -222,7 +222,7 @@ class PALayer(nn.Module):
         super().__init__()
         if pe not in PE_MODES:
             raise ValueError(f"net.pe = {pe!r}: one of {', '.join(PE_MODES)}")
-        self.d, self.h, self.pe = d, heads, pe
+        self.d, self.h = d, heads
         self.factor = pe == "direction"
         self.embed = DirEmbed(d) if pe != "none" else None
         self.wq = Linear(d, d)
@@ -281,9 +281,8 @@ class PACNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.backbone = Backbone(cfg)
-        pe = cfg.get("pe", "direction")
-        self.pe = pe
+        self.pe = cfg.get("pe", "direction")
         self.layers = nn.ModuleList(
-            [PALayer(cfg["d_coarse"], cfg["heads"], cfg["ffn"], pe) for _ in range(cfg["pa_layers"])])
-        self.fine = FineEmbed(cfg["d_fine"], cfg["fine_hidden"], pe)
+            [PALayer(cfg["d_coarse"], cfg["heads"], cfg["ffn"], self.pe) for _ in range(cfg["pa_layers"])])
+        self.fine = FineEmbed(cfg["d_fine"], cfg["fine_hidden"], self.pe)
         self.dustbin = nn.Parameter(torch.tensor(1.0))
