@@ -46,6 +46,9 @@ enum Command {
     /// truth: recall per part (top layer and all instances), pick precision,
     /// time per image.
     Eval(cli::eval::EvalArgs),
+    /// Diagnostic: where a result CSV's poses are flips onto a
+    /// near-symmetric twin, and why the twin judge kept them.
+    Flips(cli::flips::FlipsArgs),
     /// Write a BOP-format dataset of synthetic bin-picking scenes: physics
     /// piles of CAD or procedural parts, ray-cast depth with a
     /// structured-light noise model, masks and ground truth.
@@ -100,6 +103,7 @@ fn main() -> ExitCode {
         Command::Calibrate(c) => cli::calibrate::run(&c),
         Command::Bench(b) => cli::bench::run(&b),
         Command::Eval(e) => cli::eval::run(&e),
+        Command::Flips(f) => cli::flips::run(&f),
         Command::Synth(s) => cli::synth::run(&s),
         Command::Segment(s) => cli::segment::run(&s),
         Command::Estimate(e) => cli::estimate::run(&e),

@@ -218,6 +218,23 @@ pub struct Twins {
     /// AR top-layer 0.686 → 0.693 at 0.05 and ratio 3 (ratio 10: 0.688).
     pub resolve_evidence_margin: f64,
     pub resolve_evidence_ratio: f64,
+    /// After a registration's twins are judged on its segment, judge them
+    /// once more on the pose's own footprint — the measured points where
+    /// its surface projects, within this fraction of the diameter of the
+    /// surface's depth there — and settle the winner by ICP on its
+    /// footprint (0 = never, the default;
+    /// [`crate::passes::settle_on_footprint`]). A segment that holds part
+    /// of a neighbour, or only part of the part, pulls the twins' ICP and
+    /// hides the pixels that tell them apart; the footprint holds what the
+    /// pose itself claims. Measured at 0.1 and 4 twins, not adopted: dev
+    /// (bin detected) AR top-layer 0.732 → 0.759 and pick precision 0.983
+    /// → 1.000, but val detected 0.594 → 0.585 (calibrated 0.602 → 0.635),
+    /// and the closed-loop cell's seeds 1–2 gave 164 good picks and 7
+    /// wrong against 153 and 3 (BENCHMARKS.md, session 30).
+    pub footprint_band_frac: f64,
+    /// …judging there only this many twins (0 = all), those that verify
+    /// best against the frame before they are settled.
+    pub footprint_twins: usize,
 }
 
 impl Default for Twins {
@@ -246,6 +263,8 @@ impl Default for Twins {
             evidence_apart: 1.0,
             resolve_evidence_margin: 0.05,
             resolve_evidence_ratio: 3.0,
+            footprint_band_frac: 0.0,
+            footprint_twins: 4,
         }
     }
 }

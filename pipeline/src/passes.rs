@@ -65,9 +65,22 @@ pub fn resolve_near_symmetry(
     pose: Rigid3,
     params: &PipelineParams,
 ) -> Rigid3 {
+    resolve_twins(df, points, model, pose, params, None)
+}
+
+/// [`resolve_near_symmetry`] judging only the `limit` twins (all: `None`)
+/// that verify best against the frame unsettled, at a loose tolerance.
+fn resolve_twins(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: Rigid3,
+    params: &PipelineParams,
+    limit: Option<usize>,
+) -> Rigid3 {
     let mut pose = pose;
     for _ in 0..params.twins.resolve_rounds.max(1) {
-        let Some(judged) = judge_twins(df, points, model, &pose, params) else { return pose };
+        let Some(judged) = judge_twins_among(df, points, model, &pose, params, limit) else { return pose };
         // The evidence's placement of each judged pose, made when first
         // compared.
         let sides: Vec<OnceCell<EvidenceSide>> = judged.iter().map(|_| OnceCell::new()).collect();
@@ -301,6 +314,97 @@ pub fn pose_distance(model: &PartModel, a: &Rigid3, b: &Rigid3) -> f64 {
     }
 }
 
+/// How the twin judge sees two poses of one part on `points`: the
+/// agreement of each, at the tolerance the judge takes for `pose`
+/// ([`judge_twins`]: the fine one, the coarse one where `pose` agrees with
+/// nothing there), and the pixels that tell the two apart. A diagnostic:
+/// `zerobp flips` asks it of a flipped estimate and the truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairJudged {
+    pub pose_agreement: f64,
+    pub other_agreement: f64,
+    pub evidence: TwinEvidence,
+    pub tol_m: f64,
+}
+
+/// The twin judge's agreement of `pose` and of `other` on `points`, at the
+/// tolerance it takes for `pose` (as [`judge_pair`], without the evidence).
+fn agreements(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    other: &Rigid3,
+    params: &PipelineParams,
+) -> (f64, f64) {
+    let (a, b) = judged_pair(df, points, model, pose, other, params);
+    (a.agreement, b.agreement)
+}
+
+/// `pose` and `other` judged on `points` at the tolerance the twin judge
+/// takes for `pose`.
+fn judged_pair(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    other: &Rigid3,
+    params: &PipelineParams,
+) -> (Judged, Judged) {
+    let probe = judge_probe(points, params);
+    let a = judged_first(df, &probe, model, pose, params);
+    let b = Judged::new(df, &probe, model, other, a.tol_m, params);
+    (a, b)
+}
+
+/// The measured points the twin judge probes: every k-th of `points`, at
+/// most about `twins.judge_probe_points`. Both ways: the model surface the
+/// camera resolves (within 70° of the viewing ray) must lie on the
+/// measured depth or behind an occluder, and these points must lie on the
+/// model. The first alone cannot see a boss the twin hides on its far
+/// side: the real boss then only looks like an occluder.
+fn judge_probe(points: &[Point3<f64>], params: &PipelineParams) -> Vec<Point3<f64>> {
+    let stride = (points.len() / params.twins.judge_probe_points.max(1)).max(1);
+    points.iter().step_by(stride).copied().collect()
+}
+
+/// The first pose of a comparison judged at the judge's tolerance, unless
+/// it agrees with nothing there (it settled a little off, and its twins
+/// then agree with nothing either): then at the coarser one, so that the
+/// judge still sees which of them the frame holds. The others are judged
+/// at its `tol_m`.
+fn judged_first(
+    df: &DepthFrame,
+    probe: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    params: &PipelineParams,
+) -> Judged {
+    let tw = &params.twins;
+    let fine = tw.judge_tol_m(model.diameter_m);
+    let own = Judged::new(df, probe, model, pose, fine, params);
+    if own.agreement < tw.coarse_below {
+        Judged::new(df, probe, model, pose, tw.coarse_tol_m(model.diameter_m), params)
+    } else {
+        own
+    }
+}
+
+/// [`PairJudged`] for `pose` against `other` on `points` (camera frame).
+pub fn judge_pair(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    other: &Rigid3,
+    params: &PipelineParams,
+) -> PairJudged {
+    let (a, b) = judged_pair(df, points, model, pose, other, params);
+    let evidence =
+        EvidenceSide::of(points, model, &a).against(&EvidenceSide::of(points, model, &b), points, model, params);
+    PairJudged { pose_agreement: a.agreement, other_agreement: b.agreement, evidence, tol_m: a.tol_m }
+}
+
 /// A pose as the twin judge saw it.
 #[derive(Debug, Clone, PartialEq)]
 struct Judged {
@@ -358,24 +462,28 @@ fn judge_twins(
     pose: &Rigid3,
     params: &PipelineParams,
 ) -> Option<Vec<Judged>> {
+    judge_twins_among(df, points, model, pose, params, None)
+}
+
+/// [`judge_twins`] settling and judging only the `limit` twins (all:
+/// `None`) that verify best unsettled, at 2.5 × the verification
+/// tolerance (as [`rescue`] ranks its turns): the rest fit the frame
+/// worse before ICP than these do.
+fn judge_twins_among(
+    df: &DepthFrame,
+    points: &[Point3<f64>],
+    model: &PartModel,
+    pose: &Rigid3,
+    params: &PipelineParams,
+    limit: Option<usize>,
+) -> Option<Vec<Judged>> {
     if model.near_symmetries.is_empty() {
         return None;
     }
     let tw = &params.twins;
-    // Both ways: the model surface the camera resolves (within 70° of the
-    // viewing ray) must lie on the measured depth or behind an occluder, and
-    // the segment's own points must lie on the model. The first alone cannot
-    // see a boss the twin hides on its far side: the real boss then only
-    // looks like an occluder.
-    let stride = (points.len() / tw.judge_probe_points.max(1)).max(1);
-    let probe: Vec<Point3<f64>> = points.iter().step_by(stride).copied().collect();
-    // The judge's tolerance, unless the pose agrees with nothing there (it
-    // settled a little off, and its twins then agree with nothing either):
-    // then the coarser one, so that the judge still sees which of them the
-    // frame holds.
-    let fine = tw.judge_tol_m(model.diameter_m);
-    let own = Judged::new(df, &probe, model, pose, fine, params);
-    let tol = if own.agreement < tw.coarse_below { tw.coarse_tol_m(model.diameter_m) } else { fine };
+    let probe = judge_probe(points, params);
+    let first = judged_first(df, &probe, model, pose, params);
+    let tol = first.tol_m;
     let score = |p: &Rigid3| Judged::new(df, &probe, model, p, tol, params);
     let target = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree).ok()?;
     // A 4.5 %-of-d voxel grid settles a twin as well as 3 % did (0.479
@@ -385,9 +493,25 @@ fn judge_twins(
         max_correspondence_m: tw.icp_correspondence_frac * model.diameter_m,
         ..IcpParams::for_diameter(model.diameter_m)
     };
-    let mut judged = vec![if tol == fine { own } else { score(pose) }];
-    for s in &model.near_symmetries {
-        let twin = pose * s;
+    let mut judged = vec![first];
+    let twins: Vec<Rigid3> = match limit {
+        Some(k) if k < model.near_symmetries.len() => {
+            let loose = 2.5 * params.verify.tol_m(model.diameter_m);
+            let mut ranked: Vec<(f64, Rigid3)> = model
+                .near_symmetries
+                .iter()
+                .map(|s| {
+                    let t = pose * s;
+                    (verify_pose(df, &model.points, &model.normals, &t, loose).score, t)
+                })
+                .collect();
+            // Stable: ties keep the cached order.
+            ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+            ranked.into_iter().take(k).map(|(_, t)| t).collect()
+        }
+        _ => model.near_symmetries.iter().map(|s| pose * s).collect(),
+    };
+    for twin in twins {
         let twin = icp_point_to_plane(&vs.points, &target, &twin.inverse(), &icp)
             .map(|r| r.target_from_source.inverse())
             .unwrap_or(twin);
@@ -462,9 +586,110 @@ fn registered(
 ) -> Result<(Rigid3, f64, f64), RegistrationError> {
     let r = registrar.register(pts)?;
     let pose = resolve_near_symmetry(df, pts, model, r.camera_from_model, params);
+    let pose = settle_on_footprint(df, model, pose, params);
     let tol = params.verify.tol_m(model.diameter_m);
     let v = verify_pose(df, &model.points, &model.normals, &pose, tol);
     Ok((pose, v.score * r.inlier_fraction.sqrt(), v.score))
+}
+
+/// `pose` judged again against its twins on its own footprint
+/// ([`footprint_points`] at `twins.footprint_band_frac`; only the
+/// `twins.footprint_twins` twins that verify best unsettled), then the
+/// winner settled by ICP on its footprint — kept settled only where the
+/// twin judge finds it agreeing with the footprint at least as well (ICP
+/// on a footprint seen nearly edge-on can slide a pose off what it
+/// placed). `pose` itself when that is off or its footprint holds too few
+/// points.
+pub fn settle_on_footprint(df: &DepthFrame, model: &PartModel, pose: Rigid3, params: &PipelineParams) -> Rigid3 {
+    let band = params.twins.footprint_band_frac * model.diameter_m;
+    if band <= 0.0 {
+        return pose;
+    }
+    let pts = footprint_points(df, model, &pose, band);
+    if pts.len() < FOOTPRINT_MIN_POINTS {
+        return pose;
+    }
+    let limit = (params.twins.footprint_twins > 0).then_some(params.twins.footprint_twins);
+    let resolved = resolve_twins(df, &pts, model, pose, params, limit);
+    let pts = if resolved == pose { pts } else { footprint_points(df, model, &resolved, band) };
+    if pts.len() < FOOTPRINT_MIN_POINTS {
+        return resolved;
+    }
+    let Ok(target) = PlaneTarget::with_tree(&model.points, &model.normals, &model.tree) else { return resolved };
+    let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(&pts, FOOTPRINT_VOXEL_FRAC * model.diameter_m) else {
+        return resolved;
+    };
+    // The twins' correspondence distance.
+    let icp = IcpParams {
+        max_correspondence_m: params.twins.icp_correspondence_frac * model.diameter_m,
+        ..IcpParams::for_diameter(model.diameter_m)
+    };
+    let moved = icp_point_to_plane(&vs.points, &target, &resolved.inverse(), &icp)
+        .map_or(resolved, |r| r.target_from_source.inverse());
+    let (before, after) = agreements(df, &pts, model, &resolved, &moved, params);
+    if after >= before { moved } else { resolved }
+}
+
+/// Fewer footprint points than this: nothing to settle on.
+const FOOTPRINT_MIN_POINTS: usize = 50;
+/// The footprint's voxel grid for ICP, a fraction of the diameter.
+const FOOTPRINT_VOXEL_FRAC: f64 = 0.03;
+
+/// The measured points (camera frame) in `pose`'s footprint
+/// ([`footprint_pixels`]).
+pub fn footprint_points(df: &DepthFrame, model: &PartModel, pose: &Rigid3, band_m: f64) -> Vec<Point3<f64>> {
+    pixel_points(df, &footprint_pixels(df, model, pose, band_m))
+}
+
+/// The pixels of `pose`'s footprint, sorted: those its dense surface
+/// samples project to (each widened by one pixel each way, so that the
+/// samples' spacing leaves no holes) whose measured depth lies within
+/// `band_m` of the nearest posed surface there. What the pose claims of
+/// the frame, whatever the segmentation said: a neighbour's points lie
+/// outside it, the part's own points beyond a segment's cut inside.
+pub fn footprint_pixels(df: &DepthFrame, model: &PartModel, pose: &Rigid3, band_m: f64) -> Vec<u32> {
+    let (w, h) = (i64::from(df.width()), i64::from(df.height()));
+    let projected: Vec<(i64, i64, f64)> = model
+        .dense_points
+        .iter()
+        .filter_map(|p| {
+            let q = pose * p;
+            let uv = df.intrinsics.project(&q)?;
+            Some((uv.x.round() as i64, uv.y.round() as i64, q.z))
+        })
+        .collect();
+    let (Some(u0), Some(u1), Some(v0), Some(v1)) = (
+        projected.iter().map(|p| p.0 - 1).min().map(|u| u.max(0)),
+        projected.iter().map(|p| p.0 + 1).max().map(|u| u.min(w - 1)),
+        projected.iter().map(|p| p.1 - 1).min().map(|v| v.max(0)),
+        projected.iter().map(|p| p.1 + 1).max().map(|v| v.min(h - 1)),
+    ) else {
+        return Vec::new();
+    };
+    if u0 > u1 || v0 > v1 {
+        return Vec::new();
+    }
+    let bw = (u1 - u0 + 1) as usize;
+    let mut nearest = vec![f64::INFINITY; bw * (v1 - v0 + 1) as usize];
+    for &(u, v, z) in &projected {
+        for y in (v - 1).max(v0)..=(v + 1).min(v1) {
+            for x in (u - 1).max(u0)..=(u + 1).min(u1) {
+                let k = (y - v0) as usize * bw + (x - u0) as usize;
+                nearest[k] = nearest[k].min(z);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (k, &z) in nearest.iter().enumerate() {
+        if !z.is_finite() {
+            continue;
+        }
+        let i = ((v0 + (k / bw) as i64) * w + u0 + (k % bw) as i64) as usize;
+        if df.point_at(i).is_some_and(|m| (m.z - z).abs() < band_m) {
+            out.push(i as u32);
+        }
+    }
+    out
 }
 
 /// The measured points of `pixels` (camera frame).
@@ -1275,6 +1500,46 @@ mod tests {
         let (df, owner) = render(&[(&plate, lower), (&plate, upper)]);
         let all: Vec<u32> = (0..owner.len()).filter(|&i| owner[i] > 0).map(|i| i as u32).collect();
         (plate, upper, df, owner, all)
+    }
+
+    #[test]
+    fn the_footprint_of_the_upper_plate_holds_its_pixels_and_none_of_the_lower_one() {
+        // One segment would hold both plates; the upper pose's footprint
+        // holds what that pose places.
+        let (plate, upper, df, owner, _) = stacked_plates();
+        let model = model_of(&plate);
+        let fp = footprint_pixels(&df, &model, &upper, 0.1 * model.diameter_m);
+        assert!(fp.windows(2).all(|w| w[0] < w[1]), "sorted, no repeats");
+        let on = |n: u8| fp.iter().filter(|&&i| owner[i as usize] == n).count();
+        let upper_px = owner.iter().filter(|&&o| o == 2).count();
+        assert!(on(2) as f64 >= 0.97 * upper_px as f64, "the upper plate's pixels: {} of {upper_px}", on(2));
+        // At most the lower plate's seam just along the upper one's edge.
+        assert!((on(1) as f64) < 0.03 * fp.len() as f64, "the lower plate's: {} of {}", on(1), fp.len());
+        // Nothing where the pose places no surface.
+        let elsewhere = Rigid3::new(Vector3::new(0.5, 0.0, 0.4), Vector3::zeros());
+        assert!(footprint_pixels(&df, &model, &elsewhere, 0.01).is_empty());
+    }
+
+    #[test]
+    fn a_twin_settled_on_its_footprint_turns_back_to_the_truth() {
+        // The plate with a boss alone in view: from each of its flips, the
+        // pose settled on its own footprint is the truth, whether every
+        // twin is judged there or only the 4 that verify best unsettled.
+        let (model, truth, df, _) = plate_in_view();
+        let mut params = PipelineParams::default();
+        params.twins.footprint_band_frac = 0.1;
+        for twin in &model.near_symmetries {
+            let from = truth * twin;
+            for k in [0, 4] {
+                params.twins.footprint_twins = k;
+                let settled = settle_on_footprint(&df, &model, from, &params);
+                assert!(close(&settled, &truth, 3.0, 2.0), "from a twin, {k} judged: {settled:?}");
+            }
+        }
+        // Off: the pose as it came.
+        params.twins.footprint_band_frac = 0.0;
+        let from = truth * model.near_symmetries[0];
+        assert_eq!(settle_on_footprint(&df, &model, from, &params), from);
     }
 
     #[test]

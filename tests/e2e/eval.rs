@@ -103,6 +103,30 @@ fn eval_prints_the_table_and_json() {
 }
 
 #[test]
+fn flips_lists_the_flipped_target_and_not_the_right_one() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let results = write_fixture(dir.path());
+    let d = dir.path().to_str().expect("utf8");
+    let header = "| obj | top-layer targets | flips |";
+    // A is placed right (2 mm off): a target, no flip.
+    let o = run(&["--log", "error", "flips", "--dataset", d, "--results", results.to_str().expect("utf8")]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    assert!(out.contains(header), "{out}");
+    assert!(out.contains("\n| 1 | 1 | 0 |"), "one target, no flip: {out}");
+    // A turned onto its half-turn twin: one flip, 180° off.
+    let a = Rigid3::from_parts(Translation3::new(0.0, 0.0, 0.6), UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3));
+    let flip = a * Rigid3::from_parts(Translation3::identity(), UnitQuaternion::from_euler_angles(0.0, 0.0, PI));
+    let flipped = dir.path().join("flipped.csv");
+    write_results_csv(&flipped, &[PoseEstimate::from_camera_from_model(1, 0, 1, 0.9, &flip, 0.5)]).expect("results");
+    let o = run(&["--log", "error", "flips", "--dataset", d, "--results", flipped.to_str().expect("utf8")]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    assert!(out.contains("| 1 | 0 | 1 | 0 | 180 |"), "the flip, 180° off: {out}");
+    assert!(out.contains("\n| 1 | 1 | 1 |"), "one target, one flip: {out}");
+}
+
+#[test]
 fn eval_errors_name_the_file() {
     let dir = tempfile::tempdir().expect("tempdir");
     let results = write_fixture(dir.path());

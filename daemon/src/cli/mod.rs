@@ -12,6 +12,7 @@ pub mod closed_loop;
 pub mod demo;
 pub mod estimate;
 pub mod eval;
+pub mod flips;
 pub mod pick_eval;
 pub mod plc;
 pub mod replay_cycle;
