@@ -327,20 +327,6 @@ pub struct PairJudged {
     pub tol_m: f64,
 }
 
-/// The twin judge's agreement of `pose` and of `other` on `points`, at the
-/// tolerance it takes for `pose` (as [`judge_pair`], without the evidence).
-fn agreements(
-    df: &DepthFrame,
-    points: &[Point3<f64>],
-    model: &PartModel,
-    pose: &Rigid3,
-    other: &Rigid3,
-    params: &PipelineParams,
-) -> (f64, f64) {
-    let (a, b) = judged_pair(df, points, model, pose, other, params);
-    (a.agreement, b.agreement)
-}
-
 /// `pose` and `other` judged on `points` at the tolerance the twin judge
 /// takes for `pose`.
 fn judged_pair(
@@ -626,8 +612,8 @@ pub fn settle_on_footprint(df: &DepthFrame, model: &PartModel, pose: Rigid3, par
     };
     let moved = icp_point_to_plane(&vs.points, &target, &resolved.inverse(), &icp)
         .map_or(resolved, |r| r.target_from_source.inverse());
-    let (before, after) = agreements(df, &pts, model, &resolved, &moved, params);
-    if after >= before { moved } else { resolved }
+    let (before, after) = judged_pair(df, &pts, model, &resolved, &moved, params);
+    if after.agreement >= before.agreement { moved } else { resolved }
 }
 
 /// Fewer footprint points than this: nothing to settle on.
