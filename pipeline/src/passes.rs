@@ -324,7 +324,6 @@ pub struct PairJudged {
     pub pose_agreement: f64,
     pub other_agreement: f64,
     pub evidence: TwinEvidence,
-    pub tol_m: f64,
 }
 
 /// `pose` and `other` judged on `points` at the tolerance the twin judge
@@ -388,7 +387,7 @@ pub fn judge_pair(
     let (a, b) = judged_pair(df, points, model, pose, other, params);
     let evidence =
         EvidenceSide::of(points, model, &a).against(&EvidenceSide::of(points, model, &b), points, model, params);
-    PairJudged { pose_agreement: a.agreement, other_agreement: b.agreement, evidence, tol_m: a.tol_m }
+    PairJudged { pose_agreement: a.agreement, other_agreement: b.agreement, evidence }
 }
 
 /// A pose as the twin judge saw it.
@@ -452,9 +451,9 @@ fn judge_twins(
 }
 
 /// [`judge_twins`] settling and judging only the `limit` twins (all:
-/// `None`) that verify best unsettled, at 2.5 × the verification
-/// tolerance (as [`rescue`] ranks its turns): the rest fit the frame
-/// worse before ICP than these do.
+/// `None`) that verify best unsettled ([`ranked_unsettled`], as
+/// [`rescue`] ranks its turns): the rest fit the frame worse before ICP
+/// than these do.
 fn judge_twins_among(
     df: &DepthFrame,
     points: &[Point3<f64>],
@@ -482,18 +481,8 @@ fn judge_twins_among(
     let mut judged = vec![first];
     let twins: Vec<Rigid3> = match limit {
         Some(k) if k < model.near_symmetries.len() => {
-            let loose = 2.5 * params.verify.tol_m(model.diameter_m);
-            let mut ranked: Vec<(f64, Rigid3)> = model
-                .near_symmetries
-                .iter()
-                .map(|s| {
-                    let t = pose * s;
-                    (verify_pose(df, &model.points, &model.normals, &t, loose).score, t)
-                })
-                .collect();
-            // Stable: ties keep the cached order.
-            ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
-            ranked.into_iter().take(k).map(|(_, t)| t).collect()
+            let all = model.near_symmetries.iter().map(|s| pose * s).collect();
+            ranked_unsettled(df, model, all, params.verify.tol_m(model.diameter_m)).into_iter().take(k).collect()
         }
         _ => model.near_symmetries.iter().map(|s| pose * s).collect(),
     };
@@ -678,6 +667,17 @@ pub fn footprint_pixels(df: &DepthFrame, model: &PartModel, pose: &Rigid3, band_
     out
 }
 
+/// `poses`, not yet settled by ICP, best first by their verification
+/// against the frame at 2.5 × `tol_m` (a turn that is right fits only
+/// loosely before it settles); ties keep their order.
+fn ranked_unsettled(df: &DepthFrame, model: &PartModel, poses: Vec<Rigid3>, tol_m: f64) -> Vec<Rigid3> {
+    let loose = 2.5 * tol_m;
+    let mut ranked: Vec<(f64, Rigid3)> =
+        poses.into_iter().map(|p| (verify_pose(df, &model.points, &model.normals, &p, loose).score, p)).collect();
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+    ranked.into_iter().map(|(_, p)| p).collect()
+}
+
 /// The measured points of `pixels` (camera frame).
 pub fn pixel_points(df: &DepthFrame, pixels: &[u32]) -> Vec<Point3<f64>> {
     pixels.iter().filter_map(|&i| df.point_at(i as usize)).collect()
@@ -717,12 +717,9 @@ pub fn rescue(
             starts.push(about_camera(axis, angle));
         }
     }
-    let loose = 2.5 * tol;
-    let mut ranked: Vec<(f64, Rigid3)> =
-        starts.into_iter().map(|p| (verify_pose(df, &model.points, &model.normals, &p, loose).score, p)).collect();
-    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
     let k = params.verify.rescue_starts;
-    let scored: Vec<(Rigid3, usize)> = ranked.into_iter().take(k).map(|(_, p)| (p, 0)).collect();
+    let scored: Vec<(Rigid3, usize)> =
+        ranked_unsettled(df, model, starts, tol).into_iter().take(k).map(|p| (p, 0)).collect();
     // The twins' coarser grid: these starts are settled, not ranked finely.
     let Ok(vs) = zerobp_core::geometry::cloud::voxel_subsample(points, params.twins.icp_voxel_frac * d) else {
         return found;

@@ -2,9 +2,9 @@
 //! near-symmetric twin, and why the twin judge kept them.
 //!
 //! A flip is a top-layer target of an asymmetric part (models_info.json,
-//! as `zerobp eval` reads it) that no estimate of
-//! its image places within ADD < threshold × d while one places it within
-//! ADD-S (the same rows `zerobp eval --add-s-all` forgives). For each, on
+//! as `zerobp eval` reads it) that no estimate of its image places within
+//! ADD < threshold × d while one places it within ADD-S, both on the
+//! points `zerobp eval` scores (the targets `--add-s-all` forgives). For each, on
 //! the target's ground-truth visible mask (the segment a perfect
 //! segmentation would give) and the frame's depth, it prints how far the
 //! flip is turned, whether one of the part's cached twins turns it back,
@@ -28,7 +28,7 @@ use zerobp_bop::eval::{ModelNaming, gt_obj_ids, load_eval_models};
 use zerobp_bop::frames::load_frame;
 use zerobp_bop::results::read_results_csv;
 use zerobp_core::geometry::transform::{Rigid3, rotation_error, translation_error};
-use zerobp_core::metrics;
+use zerobp_core::metrics::{EvalParams, ObjectModel};
 use zerobp_pipeline::passes::{judge_pair, resolve_near_symmetry, settle_on_footprint};
 use zerobp_pipeline::{PartModel, PipelineParams};
 
@@ -44,11 +44,11 @@ pub struct FlipsArgs {
     /// BOP result CSV.
     #[arg(long)]
     results: PathBuf,
-    /// Top-layer targets: at least this visible fraction.
-    #[arg(long, default_value_t = 0.5)]
+    /// Top-layer targets: at least this visible fraction (as `zerobp eval`).
+    #[arg(long, default_value_t = EvalParams::default().visib_min)]
     visib_min: f64,
-    /// Correct below this fraction of the diameter.
-    #[arg(long, default_value_t = 0.1)]
+    /// Correct below this fraction of the diameter (as `zerobp eval`).
+    #[arg(long, default_value_t = EvalParams::default().threshold_frac)]
     threshold: f64,
     /// The method's tunables (TOML), as `estimate --params`.
     #[arg(long)]
@@ -86,7 +86,9 @@ pub fn run(a: &FlipsArgs) -> Result<()> {
     // Which parts are symmetric, and their diameters, as `zerobp eval`
     // reads them (models_info.json).
     let eval_models = load_eval_models(&a.dataset.join("models"), &gt_obj_ids(ds.frames()), ModelNaming::Bop)?;
-    let mut models: BTreeMap<u32, PartModel> = BTreeMap::new();
+    // Per part: the pipeline's model (the twin judge's), and the part scored
+    // with ADD-S as `zerobp eval --add-s-all` scores it.
+    let mut models: BTreeMap<u32, (PartModel, ObjectModel)> = BTreeMap::new();
     let mut tally: BTreeMap<u32, Tally> = BTreeMap::new();
     println!(
         "| scene | image | obj | inst | turned ° | nearest twin ° / mm | agreement est / truth | pixels for est / truth | judge on the true mask | settled on its footprint |"
@@ -105,9 +107,11 @@ pub fn run(a: &FlipsArgs) -> Result<()> {
                 continue;
             }
             if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(g.obj_id) {
-                slot.insert(part_from_mesh(&model_path(&a.dataset, g.obj_id), &params, None)?);
+                let part = part_from_mesh(&model_path(&a.dataset, g.obj_id), &params, None)?;
+                let adds = ObjectModel::try_new(g.obj_id, judged_by.points().to_vec(), judged_by.diameter_m(), true)?;
+                slot.insert((part, adds));
             }
-            let model = &models[&g.obj_id];
+            let (model, adds) = &models[&g.obj_id];
             let t = tally.entry(g.obj_id).or_default();
             t.targets += 1;
             let n_gt = f.gt.iter().filter(|h| h.obj_id == g.obj_id).count();
@@ -116,15 +120,13 @@ pub fn run(a: &FlipsArgs) -> Result<()> {
                 .map(|v| v.iter().take(n_gt).map(|e| e.1).collect())
                 .unwrap_or_default();
             let limit = a.threshold * judged_by.diameter_m();
-            let stride = (model.points.len() / 1000).max(1);
-            let samples: Vec<Point3<f64>> = model.points.iter().step_by(stride).copied().collect();
-            if ests.iter().any(|e| metrics::add(&samples, e, &truth) < limit) {
+            let correct = |p: &Rigid3| judged_by.error_below(p, &truth, limit).is_some();
+            if ests.iter().any(correct) {
                 continue;
             }
             let flip = ests
                 .iter()
-                .map(|e| (metrics::adds(&samples, e, &truth), *e))
-                .filter(|(d, _)| *d < limit)
+                .filter_map(|e| adds.error_below(e, &truth, limit).map(|d| (d, *e)))
                 .min_by(|x, y| x.0.total_cmp(&y.0));
             let Some((_, est)) = flip else { continue };
             t.flips += 1;
@@ -156,13 +158,12 @@ pub fn run(a: &FlipsArgs) -> Result<()> {
                 t.evidence_for_truth += 1;
             }
             let resolved = resolve_near_symmetry(depth, &points, model, est, &params);
-
-            let fixed = metrics::add(&samples, &resolved, &truth) < limit;
+            let fixed = correct(&resolved);
             if fixed {
                 t.resolved_to_truth += 1;
             }
             let settled = settle_on_footprint(depth, model, est, &params);
-            let settles = metrics::add(&samples, &settled, &truth) < limit;
+            let settles = correct(&settled);
             if settles {
                 t.settled_to_truth += 1;
             }
