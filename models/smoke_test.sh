@@ -123,4 +123,22 @@ if [[ -f models/manifest.json && -f models/golden/io/golden.json ]]; then
   "$PY" -m zerobp_pac.check_golden --artifacts models/artifacts --golden models/golden/io \
       --manifest models/manifest.json 2>&1 | { grep -v '^WARNING' || true; }
 fi
+echo "== boundary network: train, resume, export with parity, --init from the committed checkpoint"
+"$PY" -u -m zerobp_seg.train --data "$WORK/train" --val "$WORK/val" --out "$WORK/bnd" --iters 6 --batch 2 \
+    --crop 64 --val-every 3 --stop-after 3 > "$WORK/bnd1.log"
+grep -q "stopped at iteration 3" "$WORK/bnd1.log"
+"$PY" -u -m zerobp_seg.train --data "$WORK/train" --val "$WORK/val" --out "$WORK/bnd" --iters 6 --batch 2 \
+    --crop 64 --val-every 3 > "$WORK/bnd2.log"
+grep -q "resumed from .* at iteration 3" "$WORK/bnd2.log" && grep -q "stopped at iteration 6" "$WORK/bnd2.log"
+"$PY" -m zerobp_seg.export --checkpoint "$WORK/bnd/last.pt" --out "$WORK/bnd-export" 2>&1 | grep '^wrote'
+"$PY" - "$WORK/bnd-export" <<'PY'
+import hashlib, json, os, sys
+d = sys.argv[1]
+m = json.load(open(os.path.join(d, "manifest.json")))
+assert m["format"] == "zerobp-boundary-onnx v1" and m["training_iterations"] == 6, m
+assert hashlib.sha256(open(os.path.join(d, m["file"]), "rb").read()).hexdigest() == m["sha256"]
+print("ok: boundary manifest names its graph by sha256")
+PY
+"$PY" -u -m zerobp_seg.train --data "$WORK/train" --val "$WORK/val" --out "$WORK/bnd-init" --iters 2 --batch 2 \
+    --crop 64 --val-every 2 --init models/checkpoints/boundary.pt | grep -q "initialised from models/checkpoints/boundary.pt"
 echo "models smoke test passed in $((SECONDS - t0)) s"

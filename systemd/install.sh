@@ -28,6 +28,13 @@ install -m 0644 "$here/zerobp.service" "$destdir/etc/systemd/system/zerobp.servi
 install -m 0644 "$here/zerobp.toml" "$destdir/etc/zerobp/zerobp.toml.example"
 [ -e "$destdir/etc/zerobp/zerobp.toml" ] || install -m 0644 "$here/zerobp.toml" "$destdir/etc/zerobp/zerobp.toml"
 [ -f "$here/../docs/protocol.md" ] && install -m 0644 "$here/../docs/protocol.md" "$destdir/usr/local/share/doc/zerobp/protocol.md"
+# The boundary network of the learned segmenter (the daemon's default; it
+# segments geometrically, and logs why, without it or ONNX Runtime).
+if [ -f "$here/../models/boundary/manifest.json" ]; then
+  install -d "$destdir/usr/local/share/zerobp/models/boundary"
+  install -m 0644 "$here/../models/boundary/manifest.json" "$here/../models/boundary/boundary.onnx" \
+    "$destdir/usr/local/share/zerobp/models/boundary/"
+fi
 
 if [ -n "$destdir" ]; then
   echo "laid out under $destdir (no user created, systemd not touched)"

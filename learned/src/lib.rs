@@ -32,12 +32,16 @@
 //! them into the part's store artifact (`ModelStore::add_descriptors`), so
 //! the daemon loads an installed part without running the backbone.
 
+pub mod boundary;
 pub mod graphs;
 pub mod manifest;
 pub mod padding;
 pub mod register;
 pub mod runtime;
 
+pub use boundary::{
+    BoundaryError, BoundaryNet, DEFAULT_BOUNDARY_MANIFEST, INSTALLED_BOUNDARY_MANIFEST, default_boundary_manifest,
+};
 pub use graphs::{GraphError, Input, PacGraphs, SessionOptions};
 pub use manifest::{DEFAULT_MANIFEST, Manifest, ManifestError, Precision};
 pub use register::{LearnedError, LearnedModel, LearnedParams, LearnedRegistrar, register};

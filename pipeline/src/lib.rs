@@ -38,7 +38,7 @@ pub mod recall;
 #[cfg(test)]
 mod testkit;
 
-pub use frame::{min_segment_pixels, segment_frame};
+pub use frame::{BoundarySource, min_segment_pixels, segment_frame};
 pub use params::PipelineParams;
 pub use part::{Backend, PartError, PartModel, PickSettings, PickablePart, PreparedPart};
 pub use passes::{Candidate, Registered, register_segments};

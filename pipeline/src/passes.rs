@@ -872,6 +872,11 @@ pub(crate) fn split_pieces(
         ),
         ..params.segment
     };
+    // Where the boundary network cut the segment, its pieces.
+    let cut: Vec<&Vec<u32>> = seg.cuts.iter().filter(|p| p.len() >= seg_params.min_pixels).collect();
+    if cut.len() >= 2 {
+        return cut.into_iter().take(params.second_pass.pieces_per_split).cloned().collect();
+    }
     let pieces = split_by_boundaries(df, &seg.pixels, &seg_params);
     if pieces.len() < 2 {
         return top_crop(df, &seg.pixels, model.diameter_m, params.second_pass.top_crop_frac, seg_params.min_pixels)
@@ -1450,6 +1455,41 @@ mod tests {
         // The merge scores higher than the larger fragment alone.
         let best = |r: &Registered| r.candidates.iter().map(|c| c.score).fold(0.0, f64::max);
         assert!(best(&r) >= best(&r0), "{r:?} {r0:?}");
+    }
+
+    #[test]
+    fn a_segment_the_boundary_network_cut_splits_into_its_pieces() {
+        // Both brackets in one segment, as a region growing that sees no
+        // boundary between them gives; the network's pieces are the parts.
+        let (df, segs, mut model, truths, full_view) = two_brackets_one_cut();
+        let parts: Vec<Vec<u32>> = {
+            let mut a = union_sorted(&[segs[0].pixels.as_slice(), segs[2].pixels.as_slice()]);
+            let mut b = segs[1].pixels.clone();
+            if b.len() > a.len() {
+                std::mem::swap(&mut a, &mut b);
+            }
+            vec![a, b]
+        };
+        let mut merged = Segment::from_pixels(&df, union_sorted(&[parts[0].as_slice(), parts[1].as_slice()]));
+        let params = PipelineParams::default();
+        let without = split_pieces(&df, &merged, &model, &params);
+        merged.cuts = parts.clone();
+        assert_eq!(split_pieces(&df, &merged, &model, &params), parts, "the network's pieces, largest first");
+        assert_ne!(without, parts, "the concave-boundary split alone does not find them");
+        // One piece too small for the part: the boundary split decides.
+        let mut one = merged.clone();
+        one.cuts = vec![parts[0].clone(), parts[1][..10].to_vec()];
+        assert_eq!(split_pieces(&df, &one, &model, &params), without);
+        // Through the passes: the merged segment's own pose cannot explain
+        // both parts, its pieces are registered, and both parts are found.
+        let centroid_in_model = Point3::from(
+            model.dense_points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / model.dense_points.len() as f64,
+        );
+        model.registrar = Box::new(Oracle { truths: truths.to_vec(), centroid_in_model, full_view });
+        let r = register_segments(&df, std::slice::from_ref(&merged), &model, &params, &|| false);
+        for t in &truths {
+            assert!(r.candidates.iter().any(|c| close(&c.camera_from_model, t, 0.1, 0.1)), "{r:?}");
+        }
     }
 
     #[test]

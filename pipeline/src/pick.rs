@@ -172,6 +172,8 @@ pub struct CycleFrame<'a> {
     /// What the last cycle of this part left, from the same fixed camera
     /// (`None`: start from scratch).
     pub last: Option<&'a Recall>,
+    /// The learned boundary network, when the caller runs one.
+    pub boundaries: Option<&'a dyn crate::frame::BoundarySource>,
 }
 
 /// One frame of a cycle: the bin, the segments, both registration passes,
@@ -204,7 +206,7 @@ pub fn pick_in_frame(
         reused: 0,
         recall: None,
     };
-    let (det, segs) = match segment_frame(df, prior, Some(model.diameter_m), params) {
+    let (det, segs) = match segment_frame(df, prior, Some(model.diameter_m), params, frame.boundaries) {
         Ok(r) => r,
         Err(e) => return no(NoPickReason::BinNotFound, e.to_string(), None, 0),
     };

@@ -70,7 +70,13 @@ fn installer_lays_out_files_and_keeps_an_existing_config() {
     };
     let o = run();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for f in ["usr/local/bin/zerobp", "etc/systemd/system/zerobp.service", "etc/zerobp/zerobp.toml"] {
+    for f in [
+        "usr/local/bin/zerobp",
+        "etc/systemd/system/zerobp.service",
+        "etc/zerobp/zerobp.toml",
+        "usr/local/share/zerobp/models/boundary/manifest.json",
+        "usr/local/share/zerobp/models/boundary/boundary.onnx",
+    ] {
         assert!(dest.join(f).is_file(), "{f} missing");
     }
     std::fs::write(dest.join("etc/zerobp/zerobp.toml"), "# site config\n").expect("edit");

@@ -53,6 +53,42 @@ pub struct SegmentParams {
     /// session 11).
     #[serde(default = "default_max_gap_px")]
     pub max_gap_px: u32,
+    /// With a learned [`BoundaryMap`] ([`segment_depth_cut`]): a link is
+    /// cut where the map's logit at either pixel is above this, however
+    /// smooth or convex the surface there looks.
+    #[serde(default = "default_boundary_cut")]
+    pub boundary_cut: f32,
+    /// With a learned [`BoundaryMap`]: a concave crease is linked where the
+    /// logit at both pixels is below this (the network sees one part, as a
+    /// part with inner corners is); `None` (the default): never.
+    #[serde(default)]
+    pub boundary_join: Option<f32>,
+    /// With a learned [`BoundaryMap`]: after the growing, the pixels the
+    /// network closed are given back to the segments they link to
+    /// smoothly (nearest first), so a cut band costs a part none of its
+    /// own edge; they never join two segments.
+    #[serde(default)]
+    pub boundary_regrow: bool,
+    /// What a learned [`BoundaryMap`] does to the frame's segments.
+    #[serde(default)]
+    pub boundary_use: BoundaryUse,
+}
+
+/// What a learned [`BoundaryMap`] does to the frame's segments.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoundaryUse {
+    /// The segments are those of the region growing alone; each records
+    /// the pieces the network cuts it into ([`Segment::cuts`]), which the
+    /// pipeline registers when no pose explains the whole segment.
+    #[default]
+    Pieces,
+    /// The region growing itself is cut where the network sees a boundary.
+    Cut,
+}
+
+fn default_boundary_cut() -> f32 {
+    0.0
 }
 
 fn default_max_gap_px() -> u32 {
@@ -80,6 +116,10 @@ impl Default for SegmentParams {
             convex_boundary_frac: default_convex_boundary_frac(),
             min_boundary_links: default_min_boundary_links(),
             max_gap_px: default_max_gap_px(),
+            boundary_cut: default_boundary_cut(),
+            boundary_join: None,
+            boundary_regrow: false,
+            boundary_use: BoundaryUse::default(),
         }
     }
 }
@@ -93,6 +133,11 @@ pub struct Segment {
     pub bbox: [u32; 4],
     /// Mean depth, metres.
     pub mean_depth_m: f64,
+    /// The pieces a learned boundary network cuts this segment into
+    /// ([`cut_pieces`]), largest first: empty without a network, or when
+    /// it leaves the segment whole.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cuts: Vec<Vec<u32>>,
 }
 
 impl Segment {
@@ -102,7 +147,7 @@ impl Segment {
         pixels.sort_unstable();
         let z: f64 = pixels.iter().map(|&i| frame.depth_at(i as usize) as f64).sum();
         let mean_depth_m = z / pixels.len().max(1) as f64;
-        Segment { bbox: pixel_bbox(frame.width(), &pixels), mean_depth_m, pixels }
+        Segment { bbox: pixel_bbox(frame.width(), &pixels), mean_depth_m, pixels, cuts: Vec::new() }
     }
 }
 
@@ -123,22 +168,109 @@ fn pixel_bbox(width: u32, pixels: &[u32]) -> [u32; 4] {
     [u0, v0, u1 - u0 + 1, v1 - v0 + 1]
 }
 
+/// Where a learned network sees parts end: one logit per 2×2 block of a
+/// window of the frame (> 0: a boundary), as `models/zerobp_seg` computes
+/// it from [`BoundaryMap::input`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoundaryMap {
+    /// The window, in full-resolution pixels: (u0, v0, width, height), all even.
+    pub window: [u32; 4],
+    /// `window` width / 2 × height / 2 logits, row-major.
+    pub logits: Vec<f32>,
+}
+
+impl BoundaryMap {
+    /// The even-aligned window covering `bbox` (x, y, w, h) inside a frame
+    /// of `width` × `height`.
+    pub fn window_of(bbox: [u32; 4], width: u32, height: u32) -> [u32; 4] {
+        let u0 = bbox[0] & !1;
+        let v0 = bbox[1] & !1;
+        let u1 = ((bbox[0] + bbox[2] + 1) & !1).min(width & !1);
+        let v1 = ((bbox[1] + bbox[3] + 1) & !1).min(height & !1);
+        [u0, v0, u1.saturating_sub(u0), v1.saturating_sub(v0)]
+    }
+
+    /// The network's input over `window` (from [`Self::window_of`]): each
+    /// 2×2 block's mean depth in metres over its pixels with depth, 0 where
+    /// none has any; row-major, `window` width / 2 wide. The training
+    /// data's rule (`models/zerobp_seg/data.py`, `half_depth`).
+    pub fn input(frame: &DepthFrame, window: [u32; 4]) -> Vec<f32> {
+        let [u0, v0, w, h] = window;
+        let fw = frame.width() as usize;
+        let mut out = Vec::with_capacity((w / 2 * (h / 2)) as usize);
+        for bv in 0..h / 2 {
+            for bu in 0..w / 2 {
+                let (mut s, mut n) = (0.0f64, 0u32);
+                for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let (u, v) = ((u0 + 2 * bu + du) as usize, (v0 + 2 * bv + dv) as usize);
+                    let z = frame.depth_at(v * fw + u);
+                    if z > 0.0 {
+                        s += z as f64;
+                        n += 1;
+                    }
+                }
+                out.push(if n > 0 { (s / n as f64) as f32 } else { 0.0 });
+            }
+        }
+        out
+    }
+
+    /// The logit at full-resolution pixel `i` of a frame `frame_width`
+    /// wide; −∞ outside the window.
+    pub fn logit_at(&self, frame_width: u32, i: usize) -> f32 {
+        let (u, v) = ((i as u32) % frame_width, (i as u32) / frame_width);
+        let [u0, v0, w, h] = self.window;
+        if u < u0 || v < v0 || u >= u0 + w || v >= v0 + h {
+            return f32::NEG_INFINITY;
+        }
+        let (bu, bv) = ((u - u0) / 2, (v - v0) / 2);
+        self.logits.get((bv * (w / 2) + bu) as usize).copied().unwrap_or(f32::NEG_INFINITY)
+    }
+}
+
 /// Segments the pixels of `roi` in `frame`, largest first.
 pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -> Vec<Segment> {
+    segment_depth_cut(frame, roi, params, None)
+}
+
+/// [`segment_depth`], with the links also cut wherever `boundaries` sees a
+/// part end (logit above [`SegmentParams::boundary_cut`] at either pixel).
+pub fn segment_depth_cut(
+    frame: &DepthFrame,
+    roi: &[bool],
+    params: &SegmentParams,
+    boundaries: Option<&BoundaryMap>,
+) -> Vec<Segment> {
     let (w, h) = (frame.width() as usize, frame.height() as usize);
     // Only pixels of the region are ever linked.
     let normals = frame.normals_where(roi, params.normal_step);
     let cos = Cosines::of(params);
+    // Per pixel: may it link at all, and across a concave crease?
+    let (open, joins): (Option<Vec<bool>>, Option<Vec<bool>>) = match boundaries {
+        None => (None, None),
+        Some(b) => {
+            let logits: Vec<f32> = (0..w * h).map(|i| b.logit_at(frame.width(), i)).collect();
+            let open = logits.iter().map(|&l| l <= params.boundary_cut).collect();
+            let joins = params.boundary_join.map(|t| logits.iter().map(|&l| l < t).collect());
+            (Some(open), joins)
+        }
+    };
     let linked = |a: usize, b: usize| {
         roi[a]
             && roi[b]
-            && matches!(classify_link(frame, a, b, (normals[a], normals[b]), params, &cos), Link::Smooth | Link::Convex)
+            && open.as_ref().is_none_or(|o| o[a] && o[b])
+            && match classify_link(frame, a, b, (normals[a], normals[b]), params, &cos) {
+                Link::Smooth | Link::Convex => true,
+                Link::Concave => joins.as_ref().is_some_and(|j| j[a] && j[b]),
+                Link::Jump | Link::None => false,
+            }
     };
+    let closed = |i: usize| open.as_ref().is_some_and(|o| !o[i]);
     let mut label = vec![u32::MAX; w * h];
-    let mut segments = Vec::new();
+    let mut segments: Vec<Vec<u32>> = Vec::new();
     let mut queue = Vec::new();
     for start in 0..w * h {
-        if !roi[start] || label[start] != u32::MAX {
+        if !roi[start] || label[start] != u32::MAX || closed(start) {
             continue;
         }
         let id = segments.len() as u32;
@@ -173,6 +305,35 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
         }
         segments.push(pixels);
     }
+    if params.boundary_regrow && open.is_some() {
+        // Breadth first from every segment at once: a closed pixel goes to
+        // the segment that reaches it first over a smooth or convex link.
+        let mut fifo: std::collections::VecDeque<usize> = segments.iter().flatten().map(|&p| p as usize).collect();
+        while let Some(i) = fifo.pop_front() {
+            let id = label[i];
+            let (u, v) = (i % w, i / w);
+            let neighbours = [
+                (u > 0).then(|| i - 1),
+                (u + 1 < w).then(|| i + 1),
+                (v > 0).then(|| i - w),
+                (v + 1 < h).then(|| i + w),
+            ];
+            for j in neighbours.into_iter().flatten() {
+                if roi[j]
+                    && label[j] == u32::MAX
+                    && closed(j)
+                    && matches!(
+                        classify_link(frame, i, j, (normals[i], normals[j]), params, &cos),
+                        Link::Smooth | Link::Convex
+                    )
+                {
+                    label[j] = id;
+                    segments[id as usize].push(j as u32);
+                    fifo.push_back(j);
+                }
+            }
+        }
+    }
     let mut out: Vec<Segment> = segments
         .into_iter()
         .filter(|p| p.len() >= params.min_pixels)
@@ -180,6 +341,30 @@ pub fn segment_depth(frame: &DepthFrame, roi: &[bool], params: &SegmentParams) -
         .collect();
     out.sort_by(|a, b| b.pixels.len().cmp(&a.pixels.len()).then(a.pixels[0].cmp(&b.pixels[0])));
     out
+}
+
+/// Records in each of `segments` (from [`segment_depth`]) the pieces that
+/// `cut` (from [`segment_depth_cut`] on the same frame and region, whose
+/// links are a subset of those) divides it into: the pieces of at least
+/// `min_pixels`, largest first, when there are two or more.
+pub fn cut_pieces(segments: &mut [Segment], cut: &[Segment], frame_len: usize, min_pixels: usize) {
+    let mut owner = vec![u32::MAX; frame_len];
+    for (k, c) in cut.iter().enumerate() {
+        for &p in &c.pixels {
+            owner[p as usize] = k as u32;
+        }
+    }
+    for seg in segments.iter_mut() {
+        let mut by: std::collections::BTreeMap<u32, Vec<u32>> = std::collections::BTreeMap::new();
+        for &p in &seg.pixels {
+            if owner[p as usize] != u32::MAX {
+                by.entry(owner[p as usize]).or_default().push(p);
+            }
+        }
+        let mut pieces: Vec<Vec<u32>> = by.into_values().filter(|p| p.len() >= min_pixels).collect();
+        pieces.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
+        seg.cuts = if pieces.len() >= 2 { pieces } else { Vec::new() };
+    }
 }
 
 /// How two neighbouring pixels relate.
@@ -569,8 +754,59 @@ mod tests {
     }
 
     #[test]
+    fn a_learned_boundary_cuts_two_flush_plates_apart_and_nothing_else() {
+        // Two plates side by side, flush at 0.9 m over a floor at 1 m: one
+        // smooth surface to the region growing, two parts to a network
+        // that sees the seam at u = 80.
+        let k = Intrinsics { width: 160, height: 120, fx: 300.0, fy: 300.0, cx: 80.0, cy: 60.0 };
+        let mut d = vec![1.0f32; 160 * 120];
+        let (mut left, mut right) = (Vec::new(), Vec::new());
+        for v in 20..100u32 {
+            for u in 30..130u32 {
+                let i = v * 160 + u;
+                d[i as usize] = 0.9;
+                if u < 80 { left.push(i) } else { right.push(i) }
+            }
+        }
+        let f = DepthFrame::try_new(k, d).expect("valid");
+        let roi: Vec<bool> = f.depth_m().iter().map(|&z| z < 0.95).collect();
+        let params = SegmentParams { min_pixels: 100, ..SegmentParams::default() };
+        assert_eq!(segment_depth(&f, &roi, &params).len(), 1, "flush plates are one surface");
+        let window = BoundaryMap::window_of([29, 19, 101, 81], 160, 120);
+        assert_eq!(window, [28, 18, 102, 82], "even, covering the box");
+        let (hw, hh) = (window[2] / 2, window[3] / 2);
+        // The seam: the two half-resolution columns either side of u = 80.
+        let logits: Vec<f32> = (0..hw * hh)
+            .map(|b| {
+                let u = window[0] + 2 * (b % hw);
+                if (78..82).contains(&u) { 3.0 } else { -3.0 }
+            })
+            .collect();
+        let map = BoundaryMap { window, logits };
+        assert_eq!(map.logit_at(160, (40 * 160 + 79) as usize), 3.0);
+        assert_eq!(map.logit_at(160, (40 * 160 + 60) as usize), -3.0);
+        assert_eq!(map.logit_at(160, 5), f32::NEG_INFINITY, "outside the window");
+        let cut = segment_depth_cut(&f, &roi, &params, Some(&map));
+        // Each plate loses its silhouette ring and the seam's band.
+        assert_eq!(segmentation_scores(&cut, &[left, right], 0.8), (2, 2, 2));
+        // A map that sees no boundary changes nothing.
+        let quiet = BoundaryMap { window, logits: vec![-3.0; (hw * hh) as usize] };
+        assert_eq!(segment_depth_cut(&f, &roi, &params, Some(&quiet)), segment_depth(&f, &roi, &params));
+        // Nor does one above the threshold the parameters set.
+        let high = SegmentParams { boundary_cut: 5.0, ..params };
+        assert_eq!(segment_depth_cut(&f, &roi, &high, Some(&map)).len(), 1);
+    }
+
+    #[test]
+    fn the_network_input_is_each_blocks_mean_depth_over_pixels_with_depth() {
+        let k = Intrinsics { width: 4, height: 2, fx: 1.0, fy: 1.0, cx: 2.0, cy: 1.0 };
+        let f = DepthFrame::try_new(k, vec![1.0, 3.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0]).expect("valid");
+        assert_eq!(BoundaryMap::input(&f, [0, 0, 4, 2]), vec![2.0, 0.0]);
+    }
+
+    #[test]
     fn misses_are_told_apart() {
-        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0 };
+        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0, cuts: Vec::new() };
         let gt: Vec<u32> = (0..10).collect();
         let merged = vec![seg((0..30).collect())];
         assert_eq!(classify_miss(&merged, &gt), Miss::Merged);
@@ -582,7 +818,7 @@ mod tests {
 
     #[test]
     fn scores_are_one_to_one() {
-        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0 };
+        let seg = |p: Vec<u32>| Segment { pixels: p, bbox: [0; 4], mean_depth_m: 1.0, cuts: Vec::new() };
         let gt = vec![vec![1, 2, 3, 4], vec![10, 11]];
         let s = vec![seg(vec![1, 2, 3]), seg(vec![1, 2, 3, 4]), seg(vec![20, 21])];
         assert_eq!(segmentation_scores(&s, &gt, 0.5), (1, 3, 2));

@@ -27,6 +27,53 @@ pub struct BackendArgs {
     /// one per registration thread).
     #[arg(long, default_value_t = zerobp_learned::SessionOptions::default().intra_threads)]
     pub ort_threads: usize,
+    #[command(flatten)]
+    pub segmenter: SegmenterArgs,
+}
+
+/// How a subcommand segments its frames.
+#[derive(Debug, Args)]
+pub struct SegmenterArgs {
+    /// Segmentation: geometric (region growing on depth and normals alone)
+    /// or learned (the same, and each segment's pieces where the boundary
+    /// network of --boundary-manifest sees parts end, registered when no
+    /// pose explains the whole segment). Default: learned, and geometric
+    /// with a warning when ONNX Runtime or the network cannot be loaded;
+    /// named explicitly, a network that cannot be loaded is an error.
+    #[arg(long, value_enum)]
+    pub segmenter: Option<Segmenter>,
+    /// Manifest of the learned boundary network.
+    #[arg(long, default_value = zerobp_learned::DEFAULT_BOUNDARY_MANIFEST)]
+    pub boundary_manifest: PathBuf,
+}
+
+impl SegmenterArgs {
+    /// The boundary network unless `--segmenter geometric`; `None` with a
+    /// warning when the default cannot open it, an error naming the fix
+    /// when `--segmenter learned` cannot.
+    pub fn open(
+        &self,
+        ort_lib: Option<&std::path::Path>,
+        threads: usize,
+    ) -> Result<Option<Arc<zerobp_learned::BoundaryNet>>> {
+        match (self.segmenter, zerobp_learned::BoundaryNet::open(&self.boundary_manifest, ort_lib, threads)) {
+            (Some(Segmenter::Geometric), _) => Ok(None),
+            (_, Ok(net)) => Ok(Some(Arc::new(net))),
+            (None, Err(e)) => {
+                eprintln!("warning: the learned segmenter cannot be used ({e}); segmenting geometrically");
+                Ok(None)
+            }
+            (Some(Segmenter::Learned), Err(e)) => Err(anyhow::Error::new(e)
+                .context("the learned segmenter (use --segmenter geometric for region growing alone)")),
+        }
+    }
+}
+
+/// How the frame is cut into part candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Segmenter {
+    Geometric,
+    Learned,
 }
 
 impl BackendArgs {
@@ -40,4 +87,14 @@ impl BackendArgs {
                 .context("the learned backend (use --backend fpfh for the handcrafted one)")?;
         Ok(Some(Arc::new(graphs)))
     }
+
+    /// The boundary network of `--segmenter` (see [`SegmenterArgs::open`]).
+    pub fn boundary_net(&self) -> Result<Option<Arc<zerobp_learned::BoundaryNet>>> {
+        self.segmenter.open(self.ort_lib.as_deref(), self.ort_threads)
+    }
+}
+
+/// The boundary network as the pipeline takes it.
+pub fn as_source(net: &Option<Arc<zerobp_learned::BoundaryNet>>) -> Option<&dyn zerobp_pipeline::BoundarySource> {
+    net.as_deref().map(|n| n as &dyn zerobp_pipeline::BoundarySource)
 }

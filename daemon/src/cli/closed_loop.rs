@@ -37,6 +37,8 @@ pub struct CellArgs {
     pub detect_bin: bool,
     /// Per-trigger pictures of the segments and the poses.
     pub overlay_dir: Option<std::path::PathBuf>,
+    /// The learned boundary network (`--segmenter learned`).
+    pub boundaries: Option<std::sync::Arc<zerobp_learned::BoundaryNet>>,
 }
 
 /// What happened to the triggers of one bin, or of all bins together.
@@ -194,6 +196,7 @@ pub fn run_cell(
                 prior: &prior,
                 base_from_camera: &base_from_camera,
                 last: last.as_ref(),
+                boundaries: crate::cli::backend::as_source(&a.boundaries),
             };
             let truths: Vec<Rigid3> = scene.instances.iter().map(|i| i.camera_from_model).collect();
             let t = Instant::now();
@@ -296,7 +299,17 @@ pub fn run_cell(
             };
             if let (Some(dir), Some(det)) = (&a.overlay_dir, &result.detection) {
                 let stem = format!("bin{}-t{:02}", b + 1, run.triggers);
-                draw_trigger(dir, &stem, &capture.depth, det, &prior, part, params, &result)?;
+                draw_trigger(
+                    dir,
+                    &stem,
+                    &capture.depth,
+                    det,
+                    &prior,
+                    part,
+                    params,
+                    crate::cli::backend::as_source(&a.boundaries),
+                    &result,
+                )?;
             }
             streak = if good { 0 } else { streak + 1 };
             if left >= 2 {
@@ -349,10 +362,11 @@ fn draw_trigger(
     prior: &BinPrior,
     part: &zerobp_pipeline::PickablePart,
     params: &PipelineParams,
+    boundaries: Option<&dyn zerobp_pipeline::BoundarySource>,
     result: &zerobp_pipeline::FramePick,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create the overlay folder {}", dir.display()))?;
-    let segs = zerobp_pipeline::segment_frame(depth, prior, Some(part.part.diameter_m), params)
+    let segs = zerobp_pipeline::segment_frame(depth, prior, Some(part.part.diameter_m), params, boundaries)
         .map(|(_, s)| s)
         .unwrap_or_default();
     let save = |img: image::RgbImage, what: &str| -> Result<()> {

@@ -151,6 +151,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             nopick_limit: a.nopick_limit,
             detect_bin: a.detect_bin,
             overlay_dir: a.overlays.then(|| out.join("closed-loop")),
+            boundaries: a.learned.boundary_net()?,
         };
         let summary =
             crate::cli::closed_loop::run_cell(&name, &prepared.model.body, &loaded, &params, &settings, &cell)?;
@@ -161,6 +162,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let mut est = PacEstimator::new(store, BTreeMap::from([(1, name.clone())]), BaseFrame::Bin);
     est.calibrated_bin = !a.detect_bin;
     est.graphs = graphs;
+    est.boundaries = a.learned.boundary_net()?;
     est.overlay_dir = Some(out.join("overlays"));
     // Loaded before the first trigger, as the daemon does before READY.
     crate::serve::worker::Estimator::preload(&mut est, 1)?;

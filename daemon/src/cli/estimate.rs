@@ -232,10 +232,17 @@ fn run_single(a: &EstimateArgs, depth: &Path, params: &PipelineParams) -> Result
     let out = a.out()?;
     let df = read_depth_files(depth, intr_path)?;
     let model = part_from_mesh(cad, params, a.learned.graphs()?.as_ref())?;
+    let boundary = a.learned.boundary_net()?;
     let t = Instant::now();
     let what = depth.display().to_string();
-    let (_, segs) = segment_frame(&df, &BinPrior::Detect, Some(model.diameter_m), params)
-        .with_context(|| format!("bin of {what}"))?;
+    let (_, segs) = segment_frame(
+        &df,
+        &BinPrior::Detect,
+        Some(model.diameter_m),
+        params,
+        crate::cli::backend::as_source(&boundary),
+    )
+    .with_context(|| format!("bin of {what}"))?;
     let obj_id = a.obj_id.unwrap_or(1);
     let (poses, _) = register_frame(&df, &segs, &model, params, a, &format!("000000_000000_{obj_id:06}"))?;
     let dt = t.elapsed().as_secs_f64();
@@ -298,6 +305,7 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
     };
     let frames: Vec<&FrameRef> = frames.into_iter().take(a.limit.unwrap_or(usize::MAX)).collect();
     let learned = a.learned.graphs()?;
+    let boundary = a.learned.boundary_net()?;
     let mut models: BTreeMap<u32, PartModel> = BTreeMap::new();
     let mut results = Vec::new();
     let (mut total_s, mut instances) = (0.0, 0usize);
@@ -321,9 +329,15 @@ pub fn run(a: &EstimateArgs) -> Result<()> {
             let model = &models[&obj_id];
             // Decoded once per frame; each part only re-runs bin and segmentation.
             let loaded = match &frame_depth {
-                Ok((df, what)) => segment_frame(df, &prior, Some(model.diameter_m), &params)
-                    .map(|(_, segs)| (df.clone(), segs))
-                    .with_context(|| format!("bin of {what}")),
+                Ok((df, what)) => segment_frame(
+                    df,
+                    &prior,
+                    Some(model.diameter_m),
+                    &params,
+                    crate::cli::backend::as_source(&boundary),
+                )
+                .map(|(_, segs)| (df.clone(), segs))
+                .with_context(|| format!("bin of {what}")),
                 Err(e) => Err(anyhow::anyhow!("{e}")),
             };
             let (df, segs) = match loaded {

@@ -22,6 +22,13 @@ pub struct ReplayCycleArgs {
     /// `$STATE_DIRECTORY/models` under systemd, else ./models).
     #[arg(long)]
     store: Option<PathBuf>,
+    /// The boundary network, for a cycle that ran the learned segmenter
+    /// (its sha256 must be the recorded one).
+    #[arg(long, default_value = zerobp_learned::DEFAULT_BOUNDARY_MANIFEST)]
+    boundary_manifest: PathBuf,
+    /// ONNX Runtime library for it (see `estimate --ort-lib`).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
 }
 
 pub fn run(a: &ReplayCycleArgs) -> Result<()> {
@@ -49,9 +56,37 @@ pub fn run(a: &ReplayCycleArgs) -> Result<()> {
             rec.model_source_sha256
         );
     }
+    let boundaries = match &rec.boundary_sha256 {
+        None => None,
+        Some(sha) => {
+            let net = zerobp_learned::BoundaryNet::open(&a.boundary_manifest, a.ort_lib.as_deref(), 1).with_context(
+                || {
+                    format!(
+                        "cycle {} ran the learned segmenter; its boundary network is needed to replay it",
+                        rec.cycle
+                    )
+                },
+            )?;
+            if &net.sha256 != sha {
+                bail!(
+                    "cycle {} ran the boundary network {:.12}…, {} is {:.12}…: give --boundary-manifest of that one",
+                    rec.cycle,
+                    sha,
+                    a.boundary_manifest.display(),
+                    net.sha256
+                );
+            }
+            Some(std::sync::Arc::new(net))
+        }
+    };
     let part = load_part(&store, &rec.model, &rec.gripper, &rec.params, None)?;
-    let frame =
-        CycleFrame { depth: &depth, prior: &rec.prior, base_from_camera: &rec.base_from_camera, last: recall.as_ref() };
+    let frame = CycleFrame {
+        depth: &depth,
+        prior: &rec.prior,
+        base_from_camera: &rec.base_from_camera,
+        last: recall.as_ref(),
+        boundaries: crate::cli::backend::as_source(&boundaries),
+    };
     let t = std::time::Instant::now();
     let fp = pick_in_frame(&frame, &part, &rec.params, &rec.pick, &|| false, &mut |_| {});
     let ms = t.elapsed().as_millis();

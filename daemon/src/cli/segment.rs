@@ -10,7 +10,7 @@ use zerobp_bop::dataset::{Dataset, FrameRef};
 use zerobp_bop::frames::{load_frame, recorded_bin};
 use zerobp_core::frame::bin::BinPrior;
 use zerobp_core::frame::depth::DepthFrame;
-use zerobp_core::frame::segment::{Miss, Segment, SegmentParams, classify_miss, segment_matches};
+use zerobp_core::frame::segment::{BoundaryUse, Miss, Segment, SegmentParams, classify_miss, segment_matches};
 use zerobp_pipeline::PipelineParams;
 
 use crate::overlay::segment_overlay;
@@ -44,10 +44,29 @@ pub struct SegmentArgs {
     /// Region growing: link across up to this many pixels without depth.
     #[arg(long, default_value_t = SegmentParams::default().max_gap_px)]
     max_gap_px: u32,
+    /// --segmenter learned: cut links where the boundary logit is above this.
+    #[arg(long, default_value_t = SegmentParams::default().boundary_cut)]
+    boundary_cut: f32,
+    /// --segmenter learned: link concave creases where the logit is below this.
+    #[arg(long)]
+    boundary_join: Option<f32>,
+    /// --segmenter learned: give the closed pixels back to the segments.
+    #[arg(long)]
+    boundary_regrow: bool,
+    /// Score the segmentation the boundary network cuts (`[segment]
+    /// boundary_use = "cut"`) instead of the geometric one whose pieces
+    /// the pipeline registers (the default, "pieces").
+    #[arg(long)]
+    cut: bool,
     /// Write one PNG per frame: depth in gray, each segment in a colour,
     /// pixels outside the bin ROI darkened.
     #[arg(long)]
     overlay_dir: Option<PathBuf>,
+    #[command(flatten)]
+    segmenter: crate::cli::backend::SegmenterArgs,
+    /// ONNX Runtime library for --segmenter learned (see `estimate --ort-lib`).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
 }
 
 /// Bin localisation and segmentation of one BOP frame.
@@ -60,10 +79,11 @@ fn segment_frame(
     prior: &BinPrior,
     diameter_m: Option<f64>,
     params: &PipelineParams,
+    boundaries: Option<&dyn zerobp_pipeline::BoundarySource>,
 ) -> Result<(DepthFrame, zerobp_core::frame::bin::BinDetection, Vec<Segment>)> {
     let (df, what) = load_frame(ds, frame)?;
-    let (det, segs) =
-        zerobp_pipeline::segment_frame(&df, prior, diameter_m, params).with_context(|| format!("bin of {what}"))?;
+    let (det, segs) = zerobp_pipeline::segment_frame(&df, prior, diameter_m, params, boundaries)
+        .with_context(|| format!("bin of {what}"))?;
     Ok((df, det, segs))
 }
 
@@ -71,9 +91,11 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     let ds = Dataset::open(&a.dataset, &a.split)?;
     let info = zerobp_bop::dataset::models_info(&a.dataset).unwrap_or_default();
     let frames: Vec<&FrameRef> = ds.frames().iter().take(a.limit.unwrap_or(usize::MAX)).collect();
+    let net = a.segmenter.open(a.ort_lib.as_deref(), 1)?;
     let (mut matched, mut matched_any, mut n_seg, mut n_gt, mut seconds) = (0usize, 0usize, 0usize, 0usize, 0.0f64);
     let mut failures = 0;
     let (mut merged, mut split, mut lost) = (0usize, 0usize, 0usize);
+    let mut matched_or_piece = 0usize;
     println!("| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms |");
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (n, f) in frames.iter().enumerate() {
@@ -90,9 +112,13 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
             normal_step: a.normal_step,
             depth_jump_abs_m: a.jump_mm / 1000.0,
             max_gap_px: a.max_gap_px,
+            boundary_cut: a.boundary_cut,
+            boundary_join: a.boundary_join,
+            boundary_regrow: a.boundary_regrow,
+            boundary_use: if a.cut { BoundaryUse::Cut } else { BoundaryUse::Pieces },
             ..params.segment
         };
-        let result = segment_frame(&ds, f, &prior, diameter, &params);
+        let result = segment_frame(&ds, f, &prior, diameter, &params, crate::cli::backend::as_source(&net));
         let dt = t.elapsed().as_secs_f64();
         let (df, det, segs) = match result {
             Ok(r) => r,
@@ -128,6 +154,16 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
         let matches = segment_matches(&segs, &gts, 0.5);
         let m_any = matches.len();
         let m = matches.iter().filter(|&&(_, g)| is_target[g]).count();
+        // The boundary network's pieces are further hypotheses: targets
+        // that a segment or a piece matches.
+        let pieces: Vec<Segment> =
+            segs.iter().flat_map(|s| s.cuts.iter().map(|p| Segment::from_pixels(&df, p.clone()))).collect();
+        let by_piece = segment_matches(&pieces, &gts, 0.5);
+        matched_or_piece += (0..gts.len())
+            .filter(|&g| {
+                is_target[g] && (matches.iter().any(|&(_, mg)| mg == g) || by_piece.iter().any(|&(_, pg)| pg == g))
+            })
+            .count();
         for (g, gt) in gts.iter().enumerate() {
             if is_target[g] && !matches.iter().any(|&(_, mg)| mg == g) {
                 match classify_miss(&segs, gt) {
@@ -164,5 +200,11 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     println!(
         "unmatched targets: {merged} merged with neighbours, {split} cut into pieces, {lost} mostly outside every segment"
     );
+    if matched_or_piece > matched {
+        println!(
+            "top-layer targets a segment or one of the boundary network's pieces matches: {matched_or_piece} (recall {:.3})",
+            matched_or_piece as f64 / n_gt.max(1) as f64
+        );
+    }
     Ok(())
 }

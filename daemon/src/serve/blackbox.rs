@@ -89,6 +89,10 @@ pub struct CycleRecord {
     /// changed model.
     pub model_source_sha256: String,
     pub backend: String,
+    /// The boundary network's ONNX sha256 when the cycle ran the learned
+    /// segmenter (absent: geometric, or a recording made before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub boundary_sha256: Option<String>,
     pub capture: String,
     pub flange: Option<PoseMm>,
     pub base_from_camera: Rigid3,

@@ -90,6 +90,26 @@ pub struct EstimatorConfig {
     pub learned_manifest: Option<PathBuf>,
     #[serde(default = "default_ort_threads")]
     pub ort_threads: usize,
+    /// "learned" (the default: region growing on depth, and each segment's
+    /// pieces where the boundary network sees parts end, registered when
+    /// no pose explains the whole segment) or "geometric" (region growing
+    /// alone). When the network cannot be loaded the daemon says why and
+    /// segments geometrically.
+    #[serde(default)]
+    pub segmenter: SegmenterChoice,
+    /// The boundary network's manifest.json (default:
+    /// models/boundary/manifest.json under the working directory, else
+    /// /usr/local/share/zerobp/models/boundary/manifest.json).
+    pub boundary_manifest: Option<PathBuf>,
+}
+
+/// `[estimator] segmenter`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SegmenterChoice {
+    Geometric,
+    #[default]
+    Learned,
 }
 
 impl Default for EstimatorConfig {
@@ -100,6 +120,8 @@ impl Default for EstimatorConfig {
             ort_library: None,
             learned_manifest: None,
             ort_threads: default_ort_threads(),
+            segmenter: SegmenterChoice::default(),
+            boundary_manifest: None,
         }
     }
 }

@@ -172,6 +172,19 @@ pub fn parts_from_config(cfg: &Config) -> Result<Parts> {
             ),
         }
     }
+    if e.segmenter == crate::serve::config::SegmenterChoice::Learned {
+        let manifest = e.boundary_manifest.clone().unwrap_or_else(zerobp_learned::default_boundary_manifest);
+        match zerobp_learned::BoundaryNet::open(&manifest, e.ort_library.as_deref(), e.ort_threads) {
+            Ok(n) => {
+                tracing::info!(manifest = %manifest.display(), sha256 = %n.sha256, "boundary network loaded");
+                est.boundaries = Some(Arc::new(n));
+            }
+            // Degraded, not down: the geometric segmentation needs nothing.
+            Err(err) => {
+                tracing::error!("estimator.segmenter = \"learned\" cannot be used ({err:#}); segmenting geometrically")
+            }
+        }
+    }
     let mut params = match &e.params {
         Some(p) => crate::parts::read_pipeline_params(p).context("estimator.params")?,
         None => zerobp_pipeline::PipelineParams::default(),

@@ -225,6 +225,9 @@ pub struct PacEstimator {
     pub pick: PickConfig,
     /// The learned network, when configured and loadable (else FPFH).
     pub graphs: Option<Arc<zerobp_learned::PacGraphs>>,
+    /// The learned boundary network, when configured and loadable (else
+    /// the geometric segmentation alone).
+    pub boundaries: Option<Arc<zerobp_learned::BoundaryNet>>,
     models: HashMap<String, Arc<PickablePart>>,
     cycles: u64,
     /// What the last cycle left for reuse ([`zerobp_pipeline::recall`]),
@@ -253,6 +256,7 @@ impl PacEstimator {
             overlay_dir: None,
             pick: PickConfig::default(),
             graphs: None,
+            boundaries: None,
             models: HashMap::new(),
             cycles: 0,
             recall: None,
@@ -483,8 +487,13 @@ impl Estimator for PacEstimator {
         // The last cycle's poses, when it was of this same loaded model.
         let last =
             self.recall.take().filter(|(m, _)| std::sync::Weak::ptr_eq(m, &Arc::downgrade(&loaded))).map(|r| r.1);
-        let cycle_frame =
-            CycleFrame { depth: df, prior: &prior, base_from_camera: &base_from_camera, last: last.as_ref() };
+        let cycle_frame = CycleFrame {
+            depth: df,
+            prior: &prior,
+            base_from_camera: &base_from_camera,
+            last: last.as_ref(),
+            boundaries: crate::cli::backend::as_source(&self.boundaries),
+        };
         let mut frame =
             pick_in_frame(&cycle_frame, &loaded, &self.params, &self.pick.settings, should_stop, &mut on_stage);
         // A cancelled cycle's poses are incomplete: the next one starts afresh.
@@ -529,6 +538,7 @@ impl Estimator for PacEstimator {
                 model: self.parts.get(&request.part_id).cloned().unwrap_or_default(),
                 model_source_sha256: String::new(),
                 backend: loaded.part.backend_name().to_string(),
+                boundary_sha256: self.boundaries.as_ref().map(|n| n.sha256.clone()),
                 capture: capture.name.clone(),
                 flange: request.flange,
                 base_from_camera,
