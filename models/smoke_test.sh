@@ -140,5 +140,6 @@ assert hashlib.sha256(open(os.path.join(d, m["file"]), "rb").read()).hexdigest()
 print("ok: boundary manifest names its graph by sha256")
 PY
 "$PY" -u -m zerobp_seg.train --data "$WORK/train" --val "$WORK/val" --out "$WORK/bnd-init" --iters 2 --batch 2 \
-    --crop 64 --val-every 2 --init models/checkpoints/boundary.pt | grep -q "initialised from models/checkpoints/boundary.pt"
+    --crop 64 --val-every 2 --init models/checkpoints/boundary.pt > "$WORK/bnd-init.log"
+grep -q "initialised from models/checkpoints/boundary.pt" "$WORK/bnd-init.log"
 echo "models smoke test passed in $((SECONDS - t0)) s"
