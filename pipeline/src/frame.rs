@@ -2,7 +2,9 @@
 
 use zerobp_core::frame::bin::{BinDetection, BinError, BinPrior, localize_bin};
 use zerobp_core::frame::depth::DepthFrame;
-use zerobp_core::frame::segment::{BoundaryMap, BoundaryUse, Segment, cut_pieces, segment_depth_cut};
+use zerobp_core::frame::segment::{
+    BoundaryMap, BoundaryUse, Segment, pixel_bbox, segment_depth_cut, segment_depth_with_pieces,
+};
 
 use crate::params::PipelineParams;
 
@@ -39,39 +41,18 @@ pub fn segment_frame(
         seg.min_pixels = min_segment_pixels(df, d, z, seg.min_pixels, params.budget.min_segment_frac);
     }
     let map = boundaries.and_then(|b| {
-        let window = BoundaryMap::window_of(roi_bbox(df.width(), &det.roi), df.width(), df.height());
+        let roi = (0..det.roi.len() as u32).filter(|&i| det.roi[i as usize]);
+        let window = BoundaryMap::window_of(pixel_bbox(df.width(), roi), df.width(), df.height());
         if window[2] < 2 || window[3] < 2 {
             return None;
         }
         b.boundaries(df, window).map_err(|e| tracing::warn!("boundary network failed, segmenting without it: {e}")).ok()
     });
     let segs = match (&map, seg.boundary_use) {
-        (Some(m), BoundaryUse::Pieces) => {
-            let mut segs = segment_depth_cut(df, &det.roi, &seg, None);
-            let cut = segment_depth_cut(df, &det.roi, &seg, Some(m));
-            cut_pieces(&mut segs, &cut, df.depth_m().len(), seg.min_pixels);
-            segs
-        }
+        (Some(m), BoundaryUse::Pieces) => segment_depth_with_pieces(df, &det.roi, &seg, m),
         _ => segment_depth_cut(df, &det.roi, &seg, map.as_ref()),
     };
     Ok((det, segs))
-}
-
-/// (x, y, w, h) of the pixels set in `roi` (a frame `width` wide); all
-/// zero for none.
-fn roi_bbox(width: u32, roi: &[bool]) -> [u32; 4] {
-    let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
-    for (i, _) in roi.iter().enumerate().filter(|(_, r)| **r) {
-        let (u, v) = (i as u32 % width, i as u32 / width);
-        u0 = u0.min(u);
-        v0 = v0.min(v);
-        u1 = u1.max(u);
-        v1 = v1.max(v);
-    }
-    if u0 == u32::MAX {
-        return [0; 4];
-    }
-    [u0, v0, u1 - u0 + 1, v1 - v0 + 1]
 }
 
 /// The smallest segment worth registering for a part of `diameter_m` at

@@ -147,22 +147,22 @@ impl Segment {
         pixels.sort_unstable();
         let z: f64 = pixels.iter().map(|&i| frame.depth_at(i as usize) as f64).sum();
         let mean_depth_m = z / pixels.len().max(1) as f64;
-        Segment { bbox: pixel_bbox(frame.width(), &pixels), mean_depth_m, pixels, cuts: Vec::new() }
+        Segment { bbox: pixel_bbox(frame.width(), pixels.iter().copied()), mean_depth_m, pixels, cuts: Vec::new() }
     }
 }
 
 /// (x, y, w, h) of the pixel indices `pixels` (row-major, `width` wide);
 /// all zero for none.
-fn pixel_bbox(width: u32, pixels: &[u32]) -> [u32; 4] {
+pub fn pixel_bbox(width: u32, pixels: impl IntoIterator<Item = u32>) -> [u32; 4] {
     let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
-    for &i in pixels {
+    for i in pixels {
         let (u, v) = (i % width, i / width);
         u0 = u0.min(u);
         v0 = v0.min(v);
         u1 = u1.max(u);
         v1 = v1.max(v);
     }
-    if pixels.is_empty() {
+    if u0 == u32::MAX {
         return [0; 4];
     }
     [u0, v0, u1 - u0 + 1, v1 - v0 + 1]
@@ -241,9 +241,35 @@ pub fn segment_depth_cut(
     params: &SegmentParams,
     boundaries: Option<&BoundaryMap>,
 ) -> Vec<Segment> {
-    let (w, h) = (frame.width() as usize, frame.height() as usize);
     // Only pixels of the region are ever linked.
     let normals = frame.normals_where(roi, params.normal_step);
+    grow(frame, roi, &normals, params, boundaries)
+}
+
+/// [`segment_depth`], each segment with the pieces that `boundaries` cuts
+/// it into ([`cut_pieces`]): both growings over the same normals.
+pub fn segment_depth_with_pieces(
+    frame: &DepthFrame,
+    roi: &[bool],
+    params: &SegmentParams,
+    boundaries: &BoundaryMap,
+) -> Vec<Segment> {
+    let normals = frame.normals_where(roi, params.normal_step);
+    let mut segments = grow(frame, roi, &normals, params, None);
+    let cut = grow(frame, roi, &normals, params, Some(boundaries));
+    cut_pieces(&mut segments, &cut, roi.len(), params.min_pixels);
+    segments
+}
+
+/// The region growing of [`segment_depth_cut`] over the pixels' `normals`.
+fn grow(
+    frame: &DepthFrame,
+    roi: &[bool],
+    normals: &[Option<Vector3<f64>>],
+    params: &SegmentParams,
+    boundaries: Option<&BoundaryMap>,
+) -> Vec<Segment> {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
     let cos = Cosines::of(params);
     // Per pixel: may it link at all, and across a concave crease?
     let (open, joins): (Option<Vec<bool>>, Option<Vec<bool>>) = match boundaries {
@@ -474,7 +500,7 @@ pub fn split_by_boundaries(frame: &DepthFrame, pixels: &[u32], params: &SegmentP
         return Vec::new();
     }
     let fw = frame.width();
-    let [u0, v0, bw, bh] = pixel_bbox(fw, pixels);
+    let [u0, v0, bw, bh] = pixel_bbox(fw, pixels.iter().copied());
     let (w, h) = (bw as usize, bh as usize);
     let local = |i: u32| ((i / fw - v0) as usize) * w + (i % fw - u0) as usize;
     let global = |l: usize| (v0 + (l / w) as u32) * fw + u0 + (l % w) as u32;

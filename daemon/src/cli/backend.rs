@@ -56,14 +56,16 @@ impl SegmenterArgs {
         ort_lib: Option<&std::path::Path>,
         threads: usize,
     ) -> Result<Option<Arc<zerobp_learned::BoundaryNet>>> {
+        if self.segmenter == Some(Segmenter::Geometric) {
+            return Ok(None);
+        }
         match (self.segmenter, zerobp_learned::BoundaryNet::open(&self.boundary_manifest, ort_lib, threads)) {
-            (Some(Segmenter::Geometric), _) => Ok(None),
             (_, Ok(net)) => Ok(Some(Arc::new(net))),
             (None, Err(e)) => {
                 eprintln!("warning: the learned segmenter cannot be used ({e}); segmenting geometrically");
                 Ok(None)
             }
-            (Some(Segmenter::Learned), Err(e)) => Err(anyhow::Error::new(e)
+            (Some(_), Err(e)) => Err(anyhow::Error::new(e)
                 .context("the learned segmenter (use --segmenter geometric for region growing alone)")),
         }
     }
