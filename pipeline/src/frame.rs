@@ -35,6 +35,13 @@ pub fn segment_frame(
     boundaries: Option<&dyn BoundarySource>,
 ) -> Result<(BinDetection, Vec<Segment>), BinError> {
     let det = localize_bin(df, prior, &params.bin)?;
+    tracing::debug!(
+        calibrated = det.calibrated,
+        centre_mm = ?(det.bin.camera_from_bin.translation.vector * 1e3).map(|x| x.round()).as_slice(),
+        inner_mm = ?det.bin.inner_m.map(|x| (x * 1e3).round()),
+        roi_pixels = det.roi_pixels,
+        "bin"
+    );
     let mut seg = params.segment;
     if let Some(d) = diameter_m {
         let z = det.bin.camera_from_bin.translation.vector.norm();

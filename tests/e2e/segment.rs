@@ -45,6 +45,21 @@ fn segments_a_synthetic_bin_and_scores_it() {
             .filter_map(|part| part.split(' ').next()?.parse::<usize>().ok())
             .sum();
         assert_eq!(told, targets - matched, "{summary}\n{misses}");
+        // A detected bin is scored against the box the scene records.
+        let bin = stdout.lines().find(|l| l.starts_with("bin detected against the recorded box"));
+        if extra.is_empty() {
+            let bin = bin.unwrap_or_else(|| panic!("no bin line:\n{stdout}"));
+            assert!(bin.contains(" of 2 frames"), "{bin}");
+            let worst: f64 = bin
+                .split(" mm median, ")
+                .nth(1)
+                .and_then(|s| s.split(' ').next())
+                .and_then(|s| s.parse().ok())
+                .unwrap_or_else(|| panic!("worst floor offset: {bin}"));
+            assert!(worst < 5.0, "{bin}");
+        } else {
+            assert!(bin.is_none(), "{stdout}");
+        }
     }
     assert_eq!(std::fs::read_dir(&overlays).expect("overlays").count(), 2);
     let o = run(&["segment", "--dataset", dir.path().join("nope").to_str().expect("utf8")]);

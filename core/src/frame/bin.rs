@@ -5,11 +5,12 @@
 //! bin walls and the table are the largest, most part-like structures in the
 //! frame. With a calibrated bin box (its pose in the camera and its inner
 //! size) the ROI is exact; without one, the bin floor is found as the
-//! dominant plane facing the camera in the centre of the image (where the
-//! bin is and the table is not), the inner rectangle as the minimum-area
-//! rectangle around the visible floor, and the walls are cut away by a
-//! margin. An empty or full bin whose floor cannot be seen is an explicit
-//! error, not a guess.
+//! farthest plane facing the camera in the centre of the image (where the
+//! bin is and the table is not) that has support, levelled by its own
+//! surface normals; the inner rectangle is the visible floor's outline,
+//! turned to the walls and moved out to them where parts hide the floor in
+//! front of a wall; the walls are cut away by a margin. A bin whose floor
+//! cannot be seen at all is an explicit error, not a guess.
 
 use nalgebra::{Point3, Rotation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -353,21 +354,37 @@ pub fn localize_bin(frame: &DepthFrame, prior: &BinPrior, params: &BinParams) ->
     Ok(BinDetection { bin, roi, roi_pixels, calibrated })
 }
 
-fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError> {
-    let (w, h) = (frame.width(), frame.height());
-    let stride = params.stride.max(1) as usize;
-    let band = |n: u32| ((1.0 - params.centre_window) / 2.0 * n as f64).max(1.0) as u32;
-    let (bu, bv) = (band(w) / 4 + 1, band(h) / 4 + 1);
-    let mut points = Vec::new();
-    let mut at_border = Vec::new();
-    for v in (0..h).step_by(stride) {
-        for u in (0..w).step_by(stride) {
-            if let Some(p) = frame.point(u, v) {
-                points.push(p);
-                at_border.push(u < bu || v < bv || u + bu >= w || v + bv >= h);
+/// The points detection samples (every `stride` pixels), their pixels, and
+/// whether each lies in the image's outer band (where the table is).
+struct Samples {
+    points: Vec<Point3<f64>>,
+    pixels: Vec<(u32, u32)>,
+    at_border: Vec<bool>,
+}
+
+impl Samples {
+    fn of(frame: &DepthFrame, params: &BinParams) -> Samples {
+        let (w, h) = (frame.width(), frame.height());
+        let stride = params.stride.max(1) as usize;
+        let band = |n: u32| ((1.0 - params.centre_window) / 2.0 * n as f64).max(1.0) as u32;
+        let (bu, bv) = (band(w) / 4 + 1, band(h) / 4 + 1);
+        let mut s = Samples { points: Vec::new(), pixels: Vec::new(), at_border: Vec::new() };
+        for v in (0..h).step_by(stride) {
+            for u in (0..w).step_by(stride) {
+                if let Some(p) = frame.point(u, v) {
+                    s.points.push(p);
+                    s.pixels.push((u, v));
+                    s.at_border.push(u < bu || v < bv || u + bu >= w || v + bv >= h);
+                }
             }
         }
+        s
     }
+}
+
+fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError> {
+    let samples = Samples::of(frame, params);
+    let (points, at_border) = (&samples.points, &samples.at_border);
     let ransac = RansacParams {
         iterations: params.ransac_iterations,
         threshold_m: params.floor_threshold_m,
@@ -378,7 +395,8 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
     // Up to six planes facing the camera, peeled off one after the other:
     // typically the table around the bin, the bin floor, the rim and the
     // tops of flat parts. The table is the one that reaches the image
-    // border; the floor is the farthest of the others with real support.
+    // border; the floor is the farthest of the others with real support,
+    // or a plane farther still behind which nothing is seen (below).
     let mut remaining: Vec<usize> = (0..points.len()).collect();
     let mut candidates: Vec<(crate::geometry::plane::Plane, usize, f64)> = Vec::new();
     let mut first_error = None;
@@ -412,6 +430,19 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
         .filter(|c| c.1 * 4 >= best_support)
         .max_by(|a, b| a.0.offset.abs().total_cmp(&b.0.offset.abs()))
         .map(|c| c.0);
+    // A pile up to the rim hides most of the floor: the planes of its top
+    // layer can outnumber the floor's gaps many times over, but nothing is
+    // seen behind the floor. The farthest plane with support (and not the
+    // table, which reaches the border) is the floor.
+    let normal = candidates.first().map(|c| c.0.normal);
+    let deep = normal
+        .and_then(|n| deepest_plane(points, at_border, &n, params.floor_threshold_m, ransac.min_inliers))
+        .map(|d| d.0);
+    let floor = match (floor, deep) {
+        (Some(f), Some(d)) if d.offset < f.offset - 2.0 * params.floor_threshold_m => Some(d),
+        (None, Some(d)) => Some(d),
+        (f, _) => f,
+    };
     let Some(floor) = floor else {
         return Err(BinError::NoFloor(first_error.unwrap_or(PlaneError::NoConsensus {
             best: 0,
@@ -419,6 +450,7 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
             threshold_m: params.floor_threshold_m,
         })));
     };
+    let floor = level_floor(frame, &samples, floor, params.floor_threshold_m, ransac.min_inliers);
     finish_detection(frame, floor, params)
 }
 
@@ -449,6 +481,87 @@ fn parallel_plane(
     let offset = window[window.len() / 2].0;
     let inliers = heights.iter().filter(|h| (h.0 - offset).abs() <= threshold_m).map(|h| h.1).collect();
     Ok((crate::geometry::plane::Plane { normal: *normal, offset }, inliers))
+}
+
+/// The farthest plane along `normal` (facing the camera) that holds at
+/// least `min_support` points within `threshold_m`, fewer than a tenth of
+/// them at the image border: the bin's floor, whatever covers it.
+fn deepest_plane(
+    points: &[Point3<f64>],
+    at_border: &[bool],
+    normal: &Vector3<f64>,
+    threshold_m: f64,
+    min_support: usize,
+) -> Option<(crate::geometry::plane::Plane, usize)> {
+    // Heights along the normal: the farther from the camera, the lower.
+    let mut heights: Vec<(f64, bool)> =
+        points.iter().zip(at_border).map(|(p, &b)| (normal.dot(&p.coords), b)).collect();
+    heights.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut hi, mut border) = (0usize, 0usize);
+    let mut best: Option<(usize, usize)> = None;
+    for lo in 0..heights.len() {
+        while hi < heights.len() && heights[hi].0 - heights[lo].0 <= 2.0 * threshold_m {
+            border += heights[hi].1 as usize;
+            hi += 1;
+        }
+        let n = hi - lo;
+        let qualifies = n >= min_support.max(3) && border * 10 < n;
+        match best {
+            // Past the first qualifying window's reach: done.
+            Some((blo, _)) if heights[lo].0 - heights[blo].0 > 2.0 * threshold_m => break,
+            Some((_, bn)) if qualifies && n > bn => best = Some((lo, n)),
+            None if qualifies => best = Some((lo, n)),
+            _ => {}
+        }
+        border -= heights[lo].1 as usize;
+    }
+    let (lo, n) = best?;
+    let offset = heights[lo + n / 2].0;
+    Some((crate::geometry::plane::Plane { normal: *normal, offset }, n))
+}
+
+/// The floor levelled by its own surface. Every plane is searched along
+/// the normal of the best-supported one, and a plane slanted through the
+/// table on one side and the floor on the other can be that one: its
+/// inliers are a strip of each, and no plane fitted to them tells the slant.
+/// Their surface normals do: the floor's and the table's face straight up.
+/// Where the mean surface normal of the floor's inliers turns more than 1°
+/// from the plane's, the floor is searched again along it (at most three
+/// times); a floor whose surface agrees is returned as it is.
+fn level_floor(
+    frame: &DepthFrame,
+    samples: &Samples,
+    mut floor: crate::geometry::plane::Plane,
+    threshold_m: f64,
+    min_support: usize,
+) -> crate::geometry::plane::Plane {
+    // Normals over ±4 pixels: a few degrees of noise each, averaged over
+    // hundreds of pixels or more.
+    const STEP: u32 = 4;
+    let agree = 1f64.to_radians().cos();
+    let window = 20f64.to_radians().cos();
+    for _ in 0..3 {
+        let mut sum = Vector3::zeros();
+        let mut n = 0usize;
+        for (p, &(u, v)) in samples.points.iter().zip(&samples.pixels) {
+            if floor.signed_distance(p).abs() > threshold_m {
+                continue;
+            }
+            if let Some(m) = frame.normal(u, v, STEP).filter(|m| m.dot(&floor.normal) >= window) {
+                sum += m;
+                n += 1;
+            }
+        }
+        let Some(surface) = sum.try_normalize(1e-12).filter(|_| n >= min_support) else { break };
+        if surface.dot(&floor.normal) >= agree {
+            break;
+        }
+        match deepest_plane(&samples.points, &samples.at_border, &surface, threshold_m, min_support) {
+            Some((d, _)) => floor = d,
+            None => break,
+        }
+    }
+    floor
 }
 
 /// From the floor plane, the bin frame and inner rectangle: all floor-plane
@@ -492,15 +605,93 @@ fn finish_detection(
     let (c, sn) = (angle.cos(), angle.sin());
     let x_axis = x0 * c + y0 * sn;
     let y_axis = z_axis.cross(&x_axis);
+    // Samples are `stride` pixels apart: the true edge lies up to one
+    // spacing beyond the outermost sample, half a spacing on average.
+    let spacing = s as f64 * floor.offset.abs() / frame.intrinsics.fx;
+    let (min, max) = walls_beyond(frame, &floor, &origin, [&x_axis, &y_axis], (min, max), 0.25 * spacing, params);
     let centre2 = (min + max) / 2.0;
     let centre = origin + x_axis * centre2.x + y_axis * centre2.y;
     let rot = Rotation3::from_basis_unchecked(&[x_axis, y_axis, z_axis]);
     let camera_from_bin = Rigid3::from_parts(centre.coords.into(), UnitQuaternion::from_rotation_matrix(&rot));
-    // Samples are `stride` pixels apart: the true edge lies up to one
-    // spacing beyond the outermost sample, half a spacing on average.
-    let spacing = s as f64 * floor.offset.abs() / frame.intrinsics.fx;
     let size = max - min + Vector2::repeat(0.5 * spacing);
     Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, 0.0] })
+}
+
+/// The floor's outline moved out to the walls where parts hide the floor in
+/// front of them. Each wall's inner face is a long upright surface facing
+/// the bin's centre; its points pile up at one distance along the axis it
+/// faces, while the flanks of parts scatter. A side whose wall stands more
+/// than 5 mm beyond the outermost floor seen is moved to the wall (less
+/// `inset`, the half spacing the caller adds back); a side without clear
+/// wall evidence, or whose wall agrees with the floor, keeps the floor's.
+fn walls_beyond(
+    frame: &DepthFrame,
+    floor: &crate::geometry::plane::Plane,
+    origin: &Point3<f64>,
+    axes: [&Vector3<f64>; 2],
+    (mut min, mut max): (Vector2<f64>, Vector2<f64>),
+    inset: f64,
+    params: &BinParams,
+) -> (Vector2<f64>, Vector2<f64>) {
+    const BIN_M: f64 = 0.002;
+    const REACH_M: f64 = 0.25;
+    const MIN_SUPPORT: f64 = 100.0;
+    // Histograms of wall candidates beyond each side: [x−, x+, y−, y+].
+    let n_bins = (REACH_M / BIN_M) as usize;
+    let mut votes = vec![vec![0.0f64; n_bins]; 4];
+    let s = params.stride.max(1);
+    for v in (0..frame.height()).step_by(s as usize) {
+        for u in (0..frame.width()).step_by(s as usize) {
+            let Some(p) = frame.point(u, v) else { continue };
+            if floor.signed_distance(&p) <= 2.0 * params.floor_clearance_m {
+                continue;
+            }
+            let Some(n) = frame.normal(u, v, 4) else { continue };
+            if n.dot(&floor.normal).abs() > 0.26 {
+                continue;
+            }
+            for (k, axis) in axes.iter().enumerate() {
+                let along = (p - origin).dot(axis);
+                let facing = n.dot(axis);
+                // Beyond the max side facing back in (−axis), or beyond
+                // the min side facing +axis; from 20 mm inside the floor's
+                // edge outwards.
+                let (side, beyond) = if facing < -0.9 {
+                    (2 * k + 1, along - max[k])
+                } else if facing > 0.9 {
+                    (2 * k, min[k] - along)
+                } else {
+                    continue;
+                };
+                let b = ((beyond + 0.02) / BIN_M).floor();
+                if b >= 0.0 && (b as usize) < n_bins {
+                    votes[side][b as usize] += 1.0;
+                }
+            }
+        }
+    }
+    for (side, hist) in votes.iter().enumerate() {
+        // The strongest 3-bin window (6 mm) is the wall.
+        let Some((peak, support)) =
+            (1..n_bins - 1).map(|b| (b, hist[b - 1] + hist[b] + hist[b + 1])).max_by(|a, b| a.1.total_cmp(&b.1))
+        else {
+            continue;
+        };
+        if support < MIN_SUPPORT {
+            continue;
+        }
+        let beyond = (peak as f64 + 0.5) * BIN_M - 0.02;
+        if beyond <= 0.005 {
+            continue;
+        }
+        let (k, out) = (side / 2, beyond - inset);
+        if side % 2 == 1 {
+            max[k] += out;
+        } else {
+            min[k] -= out;
+        }
+    }
+    (min, max)
 }
 
 /// The bin's orientation in the floor plane (angle of its x axis from `x0`
@@ -732,6 +923,102 @@ mod tests {
             let z = det.bin.camera_from_bin.translation.vector.z;
             assert!((z - 1.0).abs() < 0.002, "floor at {z}");
         }
+    }
+
+    /// A flat top over the floor: its depth, and whether it covers a point
+    /// (x, y) of the bin.
+    type Top<'a> = (f64, &'a dyn Fn(f64, f64) -> bool);
+
+    /// A top-down frame, 640 × 480 px, of a bin 0.3 × 0.2 m inside with its
+    /// floor at 1.0 m and its rim at 0.7 m (deep enough that its walls
+    /// show at this size), on a table at 1.02 m, whose floor is covered by
+    /// flat tops: `(depth, covers(x, y))` in bin coordinates, the nearest
+    /// first. Rays inside the opening that reach neither a top nor the
+    /// floor end on a wall.
+    fn frame_tops(rot_deg: f64, tops: &[Top]) -> DepthFrame {
+        let k = Intrinsics { width: 640, height: 480, fx: 600.0, fy: 600.0, cx: 320.0, cy: 240.0 };
+        let (c, s) = (rot_deg.to_radians().cos(), rot_deg.to_radians().sin());
+        let mut d = vec![0f32; 640 * 480];
+        for v in 0..480 {
+            for u in 0..640 {
+                let ray = Vector3::new((u as f64 - 320.0) / 600.0, (v as f64 - 240.0) / 600.0, 1.0);
+                let (a, b) = (c * ray.x + s * ray.y, -s * ray.x + c * ray.y);
+                let inside = |z: f64, hx: f64, hy: f64| (a * z).abs() < hx && (b * z).abs() < hy;
+                let z = if !inside(0.7, 0.15, 0.1) {
+                    if inside(0.7, 0.16, 0.11) { 0.7 } else { 1.02 }
+                } else if let Some(&(z, _)) =
+                    tops.iter().find(|(z, covers)| inside(*z, 0.15, 0.1) && covers(a * z, b * z))
+                {
+                    z
+                } else if inside(1.0, 0.15, 0.1) {
+                    1.0
+                } else {
+                    (0.15 / a.abs()).min(0.1 / b.abs())
+                };
+                d[v * 640 + u] = z as f32;
+            }
+        }
+        DepthFrame::try_new(k, d).expect("valid")
+    }
+
+    /// The detected inner size (longer side first) and floor depth.
+    fn detected(f: &DepthFrame) -> ([f64; 2], f64) {
+        let det = localize_bin(f, &BinPrior::Detect, &BinParams::default()).unwrap_or_else(|e| panic!("{e}"));
+        let [ix, iy, _] = det.bin.inner_m;
+        ([ix.max(iy), ix.min(iy)], det.bin.camera_from_bin.translation.vector.z)
+    }
+
+    #[test]
+    fn a_pile_up_to_the_rim_leaves_the_floor_the_farthest_plane() {
+        // Two layers of flat tops cover all but 1.2 cm strips along the
+        // walls and a 3 cm gap in the middle; each layer has several times
+        // the floor's visible support.
+        let layer = |left: bool| {
+            move |x: f64, y: f64| {
+                x.abs() < 0.138 && y.abs() < 0.088 && !(x.abs() < 0.015 && y.abs() < 0.015) && (x < 0.0) == left
+            }
+        };
+        let (l0, l1) = (layer(true), layer(false));
+        let tops: [Top; 2] = [(0.9, &l0), (0.93, &l1)];
+        for rot in [0.0, 20.0] {
+            let f = frame_tops(rot, &tops);
+            let ([a, b], z) = detected(&f);
+            assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
+            assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
+        }
+    }
+
+    #[test]
+    fn parts_against_a_wall_do_not_move_it_in() {
+        // A slab 6 cm wide along the bin's +x wall, 5 cm off the floor: the
+        // floor ends 6 cm short of that wall, the wall stands above it.
+        let slab = |x: f64, _: f64| x > 0.09;
+        let tops: [Top; 1] = [(0.95, &slab)];
+        for rot in [0.0, 20.0] {
+            let f = frame_tops(rot, &tops);
+            let ([a, b], z) = detected(&f);
+            assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
+            assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
+        }
+    }
+
+    #[test]
+    fn a_slanted_floor_guess_is_levelled_by_the_surface() {
+        // A guess turned 5° about the y axis through the true floor's centre:
+        // its inliers are a strip of the floor, which its surface normals
+        // show to face straight up.
+        let (f, _) = frame(0.0);
+        let samples = Samples::of(&f, &BinParams::default());
+        let t = 5f64.to_radians();
+        let n = Vector3::new(t.sin(), 0.0, -t.cos());
+        let guess = crate::geometry::plane::Plane { normal: n, offset: n.dot(&Vector3::new(0.0, 0.0, 1.0)) };
+        let floor = level_floor(&f, &samples, guess, 0.003, 30);
+        let turn = floor.normal.dot(&-Vector3::z()).acos().to_degrees();
+        assert!(turn < 0.2, "normal still {turn:.2}° off");
+        assert!((floor.offset + 1.0).abs() < 0.002, "floor at {}", -floor.offset);
+        // A floor that agrees with its surface is left as it is.
+        let level = crate::geometry::plane::Plane { normal: -Vector3::z(), offset: -1.0 };
+        assert_eq!(level_floor(&f, &samples, level, 0.003, 30), level);
     }
 
     #[test]

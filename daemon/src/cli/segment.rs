@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use zerobp_bop::dataset::{Dataset, FrameRef};
 use zerobp_bop::frames::{load_frame, recorded_bin};
-use zerobp_core::frame::bin::BinPrior;
+use zerobp_core::frame::bin::{BinDetection, BinPrior, localize_bin};
 use zerobp_core::frame::depth::DepthFrame;
 use zerobp_core::frame::segment::{BoundaryUse, Miss, Segment, SegmentParams, classify_miss, segment_matches};
 use zerobp_pipeline::PipelineParams;
@@ -80,7 +80,7 @@ fn segment_frame(
     diameter_m: Option<f64>,
     params: &PipelineParams,
     boundaries: Option<&dyn zerobp_pipeline::BoundarySource>,
-) -> Result<(DepthFrame, zerobp_core::frame::bin::BinDetection, Vec<Segment>)> {
+) -> Result<(DepthFrame, BinDetection, Vec<Segment>)> {
     let (df, what) = load_frame(ds, frame)?;
     let (det, segs) = zerobp_pipeline::segment_frame(&df, prior, diameter_m, params, boundaries)
         .with_context(|| format!("bin of {what}"))?;
@@ -96,8 +96,11 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     let mut failures = 0;
     let (mut merged, mut split, mut lost) = (0usize, 0usize, 0usize);
     let mut matched_or_piece = 0usize;
-    println!("| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms |");
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let mut bins = BinScore::default();
+    println!(
+        "| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms | bin floor off, mm | bin ROI IoU |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (n, f) in frames.iter().enumerate() {
         let prior = if a.calibrated_bin {
             BinPrior::Calibrated(recorded_bin(&a.dataset, &a.split, f)?)
@@ -125,6 +128,7 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
             Err(e) => {
                 eprintln!("[{}/{}] NoPick: {e:#}", n + 1, frames.len());
                 failures += 1;
+                bins.failed += 1;
                 continue;
             }
         };
@@ -173,14 +177,25 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
                 }
             }
         }
+        // A detected bin against the one the scene records, where it does.
+        let agreement = match (&prior, recorded_bin(&a.dataset, &a.split, f)) {
+            (BinPrior::Detect, Ok(rec)) => {
+                let rec = localize_bin(&df, &BinPrior::Calibrated(rec), &params.bin)?;
+                let targets: Vec<&Vec<u32>> = gts.iter().zip(&is_target).filter(|(_, t)| **t).map(|(g, _)| g).collect();
+                Some(bins.add(&det, &rec, &targets))
+            }
+            _ => None,
+        };
         let s = segs.len();
         let g = is_target.iter().filter(|&&t| t).count();
         matched += m;
         matched_any += m_any;
         n_seg += s;
         n_gt += g;
+        let (floor, iou) =
+            agreement.map_or(("–".into(), "–".into()), |(off, iou)| (format!("{off:+.1}"), format!("{iou:.2}")));
         println!(
-            "| {} | {} | {s} | {g} | {m} | {:.2} | {:.2} | {:.0} |",
+            "| {} | {} | {s} | {g} | {m} | {:.2} | {:.2} | {:.0} | {floor} | {iou} |",
             f.scene_id,
             f.im_id,
             m_any as f64 / s.max(1) as f64,
@@ -200,6 +215,9 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     println!(
         "unmatched targets: {merged} merged with neighbours, {split} cut into pieces, {lost} mostly outside every segment"
     );
+    if let Some(line) = bins.summary() {
+        println!("{line}");
+    }
     if matched_or_piece > matched {
         println!(
             "top-layer targets a segment or one of the boundary network's pieces matches: {matched_or_piece} (recall {:.3})",
@@ -207,4 +225,65 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Detected bins scored against the boxes the scenes record.
+#[derive(Debug, Default)]
+struct BinScore {
+    /// Per frame: the recorded floor's offset from the detected floor plane
+    /// (mm, positive: the detected floor is nearer the camera), the IoU of
+    /// the two ROIs.
+    frames: Vec<(f64, f64)>,
+    /// Top-layer target pixels: all, inside the detected ROI, inside the
+    /// recorded one.
+    target_px: [usize; 3],
+    /// Frames where no bin was found.
+    failed: usize,
+}
+
+impl BinScore {
+    /// Within this the floor and ROI are called right.
+    const FLOOR_MM: f64 = 5.0;
+    const ROI_IOU: f64 = 0.9;
+
+    fn add(&mut self, det: &BinDetection, rec: &BinDetection, targets: &[&Vec<u32>]) -> (f64, f64) {
+        let n = det.bin.camera_from_bin.rotation * nalgebra::Vector3::z();
+        let off =
+            n.dot(&(det.bin.camera_from_bin.translation.vector - rec.bin.camera_from_bin.translation.vector)) * 1e3;
+        let both = det.roi.iter().zip(&rec.roi).filter(|(a, b)| **a && **b).count();
+        let either = det.roi.iter().zip(&rec.roi).filter(|(a, b)| **a || **b).count();
+        let iou = both as f64 / either.max(1) as f64;
+        for t in targets {
+            self.target_px[0] += t.len();
+            self.target_px[1] += t.iter().filter(|&&i| det.roi[i as usize]).count();
+            self.target_px[2] += t.iter().filter(|&&i| rec.roi[i as usize]).count();
+        }
+        self.frames.push((off, iou));
+        (off, iou)
+    }
+
+    fn summary(&self) -> Option<String> {
+        if self.frames.is_empty() {
+            return None;
+        }
+        let right = self.frames.iter().filter(|(o, i)| o.abs() <= Self::FLOOR_MM && *i >= Self::ROI_IOU).count();
+        let mut offs: Vec<f64> = self.frames.iter().map(|f| f.0.abs()).collect();
+        let mut ious: Vec<f64> = self.frames.iter().map(|f| f.1).collect();
+        offs.sort_by(f64::total_cmp);
+        ious.sort_by(f64::total_cmp);
+        let px = |k: usize| self.target_px[k] as f64 / self.target_px[0].max(1) as f64 * 100.0;
+        Some(format!(
+            "bin detected against the recorded box: right (floor within {} mm, ROI IoU ≥ {}) in {right} of {} frames{}; floor off by {:.1} mm median, {:.1} mm worst; ROI IoU {:.3} median, {:.3} lowest; top-layer target pixels inside the ROI {:.1} % (recorded box {:.1} %)",
+            Self::FLOOR_MM,
+            Self::ROI_IOU,
+            self.frames.len() + self.failed,
+            if self.failed > 0 { format!(" ({} without a bin)", self.failed) } else { String::new() },
+            offs[offs.len() / 2],
+            offs[offs.len() - 1],
+            ious[ious.len() / 2],
+            ious[0],
+            px(1),
+            px(2),
+        ))
+    }
 }
