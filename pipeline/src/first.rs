@@ -965,6 +965,29 @@ mod tests {
     }
 
     #[test]
+    fn the_full_frame_passes_halve_a_pose_a_twin_fits_as_well() {
+        // The plates of the test above, their half turn a distinct twin:
+        // every pose is a coin toss, and its score says so.
+        let mut p = pile(0.05);
+        p.part.part.symmetries = Default::default();
+        p.part.part.near_symmetries = vec![Rigid3::rotation(Vector3::new(0.0, 0.0, std::f64::consts::PI))];
+        let scores = |p: &Pile, factor: f64| {
+            let mut params = PipelineParams::default();
+            params.twins.ambiguous_factor = factor;
+            let r = register_segments(&p.df, &p.segs, &p.part.part, &params, &|| false);
+            r.candidates.iter().map(|c| c.score).collect::<Vec<f64>>()
+        };
+        let (verified, ranked) = (scores(&p, 1.0), scores(&p, 0.5));
+        assert!(!verified.is_empty() && verified.len() == ranked.len(), "{verified:?} {ranked:?}");
+        for (v, r) in verified.iter().zip(&ranked) {
+            assert!(*v > 0.5 && (r - 0.5 * v).abs() < 1e-12, "{verified:?} {ranked:?}");
+        }
+        // Exactly symmetric, the half turn is the same answer: untouched.
+        p.part.part.symmetries.discrete = vec![p.part.part.near_symmetries[0]];
+        assert_eq!(scores(&p, 0.5), scores(&p, 1.0));
+    }
+
+    #[test]
     fn the_cycle_does_not_depend_on_the_thread_count() {
         let p = pile(0.05);
         let run_with = |threads| {

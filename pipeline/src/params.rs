@@ -188,8 +188,15 @@ pub struct Twins {
     /// part placed turned is a wrong pick. The next best pick is taken.
     /// 0.05 was chosen over 0.1 on the closed-loop cell's seeds 1 and 2
     /// (BENCHMARKS.md, session 14). Only the pick-first cycle (the
-    /// default) applies it; `estimate` lists every pose.
+    /// default) applies it to what it sends; `estimate` lists every pose,
+    /// ranked by [`Twins::ambiguous_factor`].
     pub pick_margin: f64,
+    /// The full-frame passes (`estimate`, the full-frame cycle) multiply
+    /// the score of a pose the cycle would not send (above) by this, best
+    /// first until the best is one it would: a pose that a twin fits as
+    /// well and no pixel tells from it is a coin toss between the two, and
+    /// its score says so. 1 = scores as verified.
+    pub ambiguous_factor: f64,
     /// …counting only twins that place the part at least this fraction of
     /// the diameter from the pose ([`crate::passes::pose_distance`]; the
     /// closed-loop judge's tolerance).
@@ -257,6 +264,7 @@ impl Default for Twins {
             icp_correspondence_frac: 0.05,
             resolve_rounds: 1,
             pick_margin: 0.05,
+            ambiguous_factor: 0.5,
             pick_distinct_frac: 0.1,
             pick_evidence_ratio: 10.0,
             evidence_min: 20,

@@ -1026,6 +1026,8 @@ pub fn register_segments(
     let reg = |pixels: &&[u32]| register_pixels(df, pixels, model, params);
     let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first[..n_first], threads, should_stop, &reg);
     poses.resize(first.len(), None);
+    // The pixels each pose was registered on.
+    let mut sources: Vec<Vec<u32>> = first.iter().map(|px| px.to_vec()).collect();
     let mut registrations = poses.iter().filter(|p| p.is_some()).count();
 
     let centroids: Vec<Vector3<f64>> = first
@@ -1107,21 +1109,30 @@ pub fn register_segments(
             poses[j] = None;
         }
     }
-    for ((grown_from, _), r) in second.iter().zip(again) {
+    for ((grown_from, pixels), r) in second.iter().zip(again) {
         let Some(r) = r else { continue };
         match grown_from {
             Some(i) if poses[*i].is_some_and(|p| p.1 >= r.1) => {}
-            Some(i) => poses[*i] = Some(r),
-            None => poses.push(Some(r)),
+            Some(i) => (poses[*i], sources[*i]) = (Some(r), pixels.clone()),
+            None => {
+                poses.push(Some(r));
+                sources.push(pixels.clone());
+            }
         }
     }
     // Third: crops at the top of what no believable pose explains.
-    let mut poses: Vec<(Rigid3, f64)> = poses.into_iter().flatten().collect();
+    let (mut poses, mut sources): (Vec<(Rigid3, f64)>, Vec<Vec<u32>>) =
+        poses.into_iter().zip(sources).filter_map(|(p, s)| Some((p?, s))).unzip();
     let crops = seed_crops(df, segs, &poses, model, params);
     let n_crops = crops.len();
     let third = par_map(&crops, threads, should_stop, &|c: &Vec<u32>| register_pixels(df, c, model, params));
     registrations += third.iter().filter(|p| p.is_some()).count();
-    poses.extend(third.into_iter().flatten());
+    for (r, c) in third.into_iter().zip(crops) {
+        if let Some(r) = r {
+            poses.push(r);
+            sources.push(c);
+        }
+    }
     tracing::debug!(
         segments = first.len(),
         registered = n_first,
@@ -1133,10 +1144,46 @@ pub fn register_segments(
         "registration passes"
     );
     let keep = kept(&poses, model, params);
-    let mut candidates: Vec<Candidate> =
-        keep.into_iter().map(|k| Candidate { camera_from_model: poses[k].0, score: poses[k].1 }).collect();
-    candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let mut ranked: Vec<(Candidate, &[u32])> = keep
+        .into_iter()
+        .map(|k| (Candidate { camera_from_model: poses[k].0, score: poses[k].1 }, sources[k].as_slice()))
+        .collect();
+    ranked.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
+    rank_ambiguous(df, &mut ranked, model, params, should_stop);
+    let candidates = ranked.into_iter().map(|(c, _)| c).collect();
     Registered { candidates, registrations, first_pass: n_first, merges, remainders: n_remainders, splits: n_splits }
+}
+
+/// Best first (`ranked` is sorted), the score of each pose that the cycle
+/// would not send because a twin fits it as well ([`twin_ambiguous`] on
+/// the pixels it was registered on) is multiplied by
+/// `twins.ambiguous_factor`, until the best is one it would send (or
+/// every pose was judged); `ranked` is sorted again. Each pose is judged
+/// at most once, so the loop ends.
+fn rank_ambiguous(
+    df: &DepthFrame,
+    ranked: &mut [(Candidate, &[u32])],
+    model: &PartModel,
+    params: &PipelineParams,
+    should_stop: &(dyn Fn() -> bool + Sync),
+) {
+    let factor = params.twins.ambiguous_factor;
+    if factor.is_nan() || factor >= 1.0 || params.twins.pick_margin <= 0.0 || model.near_symmetries.is_empty() {
+        return;
+    }
+    let mut judged: Vec<Rigid3> = Vec::new();
+    loop {
+        let Some((c, pixels)) = ranked.first_mut() else { return };
+        if judged.contains(&c.camera_from_model) || should_stop() {
+            return;
+        }
+        judged.push(c.camera_from_model);
+        if !twin_ambiguous(df, &pixel_points(df, pixels), model, &c.camera_from_model, params) {
+            return;
+        }
+        c.score *= factor.max(0.0);
+        ranked.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
+    }
 }
 
 #[cfg(test)]
