@@ -639,34 +639,23 @@ fn walls_beyond(
     // Histograms of wall candidates beyond each side: [x−, x+, y−, y+].
     let n_bins = (REACH_M / BIN_M) as usize;
     let mut votes = vec![vec![0.0f64; n_bins]; 4];
-    let s = params.stride.max(1);
-    for v in (0..frame.height()).step_by(s as usize) {
-        for u in (0..frame.width()).step_by(s as usize) {
-            let Some(p) = frame.point(u, v) else { continue };
-            if floor.signed_distance(&p) <= 2.0 * params.floor_clearance_m {
+    for (p, n) in upright_points(frame, floor, params, 4) {
+        for (k, axis) in axes.iter().enumerate() {
+            let along = (p - origin).dot(axis);
+            let facing = n.dot(axis);
+            // Beyond the max side facing back in (−axis), or beyond
+            // the min side facing +axis; from 20 mm inside the floor's
+            // edge outwards.
+            let (side, beyond) = if facing < -0.9 {
+                (2 * k + 1, along - max[k])
+            } else if facing > 0.9 {
+                (2 * k, min[k] - along)
+            } else {
                 continue;
-            }
-            let Some(n) = frame.normal(u, v, 4) else { continue };
-            if n.dot(&floor.normal).abs() > 0.26 {
-                continue;
-            }
-            for (k, axis) in axes.iter().enumerate() {
-                let along = (p - origin).dot(axis);
-                let facing = n.dot(axis);
-                // Beyond the max side facing back in (−axis), or beyond
-                // the min side facing +axis; from 20 mm inside the floor's
-                // edge outwards.
-                let (side, beyond) = if facing < -0.9 {
-                    (2 * k + 1, along - max[k])
-                } else if facing > 0.9 {
-                    (2 * k, min[k] - along)
-                } else {
-                    continue;
-                };
-                let b = ((beyond + 0.02) / BIN_M).floor();
-                if b >= 0.0 && (b as usize) < n_bins {
-                    votes[side][b as usize] += 1.0;
-                }
+            };
+            let b = ((beyond + 0.02) / BIN_M).floor();
+            if b >= 0.0 && (b as usize) < n_bins {
+                votes[side][b as usize] += 1.0;
             }
         }
     }
@@ -694,6 +683,27 @@ fn walls_beyond(
     (min, max)
 }
 
+/// The sampled points (every `stride` pixels) standing upright on the
+/// floor, with their normals over ±`step` pixels: above the floor's
+/// clearance twice over, the normal within 15° of horizontal. Walls and
+/// the flanks of parts.
+fn upright_points<'a>(
+    frame: &'a DepthFrame,
+    floor: &'a crate::geometry::plane::Plane,
+    params: &BinParams,
+    step: u32,
+) -> impl Iterator<Item = (Point3<f64>, Vector3<f64>)> + 'a {
+    let s = params.stride.max(1) as usize;
+    let clearance = 2.0 * params.floor_clearance_m;
+    (0..frame.height()).step_by(s).flat_map(move |v| {
+        (0..frame.width()).step_by(s).filter_map(move |u| {
+            let p = frame.point(u, v).filter(|p| floor.signed_distance(p) > clearance)?;
+            let n = frame.normal(u, v, step).filter(|n| n.dot(&floor.normal).abs() <= 0.26)?;
+            Some((p, n))
+        })
+    })
+}
+
 /// The bin's orientation in the floor plane (angle of its x axis from `x0`
 /// towards `y0`, in [0, π/2)) from its walls: surfaces standing upright on
 /// the floor vote with their horizontal normal, folded modulo 90°. The
@@ -710,21 +720,9 @@ fn wall_angle(
     const BINS: usize = 180; // 0.5° each over 90°
     let quarter = std::f64::consts::FRAC_PI_2;
     let mut votes = vec![0.0f64; BINS];
-    let s = params.stride.max(1);
-    for v in (0..frame.height()).step_by(s as usize) {
-        for u in (0..frame.width()).step_by(s as usize) {
-            let Some(p) = frame.point(u, v) else { continue };
-            if floor.signed_distance(&p) <= 2.0 * params.floor_clearance_m {
-                continue;
-            }
-            let Some(n) = frame.normal(u, v, 2) else { continue };
-            // Within 15° of horizontal.
-            if n.dot(&floor.normal).abs() > 0.26 {
-                continue;
-            }
-            let a = n.dot(y0).atan2(n.dot(x0)).rem_euclid(quarter);
-            votes[((a / quarter * BINS as f64) as usize).min(BINS - 1)] += 1.0;
-        }
+    for (_, n) in upright_points(frame, floor, params, 2) {
+        let a = n.dot(y0).atan2(n.dot(x0)).rem_euclid(quarter);
+        votes[((a / quarter * BINS as f64) as usize).min(BINS - 1)] += 1.0;
     }
     let total: f64 = votes.iter().sum();
     if total < 100.0 {
@@ -961,11 +959,17 @@ mod tests {
         DepthFrame::try_new(k, d).expect("valid")
     }
 
-    /// The detected inner size (longer side first) and floor depth.
-    fn detected(f: &DepthFrame) -> ([f64; 2], f64) {
-        let det = localize_bin(f, &BinPrior::Detect, &BinParams::default()).unwrap_or_else(|e| panic!("{e}"));
-        let [ix, iy, _] = det.bin.inner_m;
-        ([ix.max(iy), ix.min(iy)], det.bin.camera_from_bin.translation.vector.z)
+    /// [`frame_tops`]'s bin, square to the camera and turned 20°, is
+    /// detected whole: its floor at 1.0 m, its inner size 0.3 × 0.2 m.
+    fn detects_the_whole_bin(tops: &[Top]) {
+        for rot in [0.0, 20.0] {
+            let f = frame_tops(rot, tops);
+            let det = localize_bin(&f, &BinPrior::Detect, &BinParams::default()).unwrap_or_else(|e| panic!("{e}"));
+            let [ix, iy, _] = det.bin.inner_m;
+            let ([a, b], z) = ([ix.max(iy), ix.min(iy)], det.bin.camera_from_bin.translation.vector.z);
+            assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
+            assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
+        }
     }
 
     #[test]
@@ -980,12 +984,7 @@ mod tests {
         };
         let (l0, l1) = (layer(true), layer(false));
         let tops: [Top; 2] = [(0.9, &l0), (0.93, &l1)];
-        for rot in [0.0, 20.0] {
-            let f = frame_tops(rot, &tops);
-            let ([a, b], z) = detected(&f);
-            assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
-            assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
-        }
+        detects_the_whole_bin(&tops);
     }
 
     #[test]
@@ -994,12 +993,7 @@ mod tests {
         // floor ends 6 cm short of that wall, the wall stands above it.
         let slab = |x: f64, _: f64| x > 0.09;
         let tops: [Top; 1] = [(0.95, &slab)];
-        for rot in [0.0, 20.0] {
-            let f = frame_tops(rot, &tops);
-            let ([a, b], z) = detected(&f);
-            assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
-            assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
-        }
+        detects_the_whole_bin(&tops);
     }
 
     #[test]
