@@ -1027,7 +1027,7 @@ pub fn register_segments(
     let mut poses: Vec<Option<(Rigid3, f64)>> = par_map(&first[..n_first], threads, should_stop, &reg);
     poses.resize(first.len(), None);
     // The pixels each pose was registered on.
-    let mut sources: Vec<Vec<u32>> = first.iter().map(|px| px.to_vec()).collect();
+    let mut sources: Vec<&[u32]> = first.clone();
     let mut registrations = poses.iter().filter(|p| p.is_some()).count();
 
     let centroids: Vec<Vector3<f64>> = first
@@ -1113,21 +1113,21 @@ pub fn register_segments(
         let Some(r) = r else { continue };
         match grown_from {
             Some(i) if poses[*i].is_some_and(|p| p.1 >= r.1) => {}
-            Some(i) => (poses[*i], sources[*i]) = (Some(r), pixels.clone()),
+            Some(i) => (poses[*i], sources[*i]) = (Some(r), pixels.as_slice()),
             None => {
                 poses.push(Some(r));
-                sources.push(pixels.clone());
+                sources.push(pixels.as_slice());
             }
         }
     }
     // Third: crops at the top of what no believable pose explains.
-    let (mut poses, mut sources): (Vec<(Rigid3, f64)>, Vec<Vec<u32>>) =
+    let (mut poses, mut sources): (Vec<(Rigid3, f64)>, Vec<&[u32]>) =
         poses.into_iter().zip(sources).filter_map(|(p, s)| Some((p?, s))).unzip();
     let crops = seed_crops(df, segs, &poses, model, params);
     let n_crops = crops.len();
     let third = par_map(&crops, threads, should_stop, &|c: &Vec<u32>| register_pixels(df, c, model, params));
     registrations += third.iter().filter(|p| p.is_some()).count();
-    for (r, c) in third.into_iter().zip(crops) {
+    for (r, c) in third.into_iter().zip(&crops) {
         if let Some(r) = r {
             poses.push(r);
             sources.push(c);
@@ -1146,7 +1146,7 @@ pub fn register_segments(
     let keep = kept(&poses, model, params);
     let mut ranked: Vec<(Candidate, &[u32])> = keep
         .into_iter()
-        .map(|k| (Candidate { camera_from_model: poses[k].0, score: poses[k].1 }, sources[k].as_slice()))
+        .map(|k| (Candidate { camera_from_model: poses[k].0, score: poses[k].1 }, sources[k]))
         .collect();
     ranked.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
     rank_ambiguous(df, &mut ranked, model, params, should_stop);

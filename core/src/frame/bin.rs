@@ -435,9 +435,7 @@ fn detect_bin(frame: &DepthFrame, params: &BinParams) -> Result<BinBox, BinError
     // seen behind the floor. The farthest plane with support (and not the
     // table, which reaches the border) is the floor.
     let normal = candidates.first().map(|c| c.0.normal);
-    let deep = normal
-        .and_then(|n| deepest_plane(points, at_border, &n, params.floor_threshold_m, ransac.min_inliers))
-        .map(|d| d.0);
+    let deep = normal.and_then(|n| deepest_plane(points, at_border, &n, params.floor_threshold_m, ransac.min_inliers));
     let floor = match (floor, deep) {
         (Some(f), Some(d)) if d.offset < f.offset - 2.0 * params.floor_threshold_m => Some(d),
         (None, Some(d)) => Some(d),
@@ -492,7 +490,7 @@ fn deepest_plane(
     normal: &Vector3<f64>,
     threshold_m: f64,
     min_support: usize,
-) -> Option<(crate::geometry::plane::Plane, usize)> {
+) -> Option<crate::geometry::plane::Plane> {
     // Heights along the normal: the farther from the camera, the lower.
     let mut heights: Vec<(f64, bool)> =
         points.iter().zip(at_border).map(|(p, &b)| (normal.dot(&p.coords), b)).collect();
@@ -517,7 +515,7 @@ fn deepest_plane(
     }
     let (lo, n) = best?;
     let offset = heights[lo + n / 2].0;
-    Some((crate::geometry::plane::Plane { normal: *normal, offset }, n))
+    Some(crate::geometry::plane::Plane { normal: *normal, offset })
 }
 
 /// The floor levelled by its own surface. Every plane is searched along
@@ -557,7 +555,7 @@ fn level_floor(
             break;
         }
         match deepest_plane(&samples.points, &samples.at_border, &surface, threshold_m, min_support) {
-            Some((d, _)) => floor = d,
+            Some(d) => floor = d,
             None => break,
         }
     }

@@ -178,13 +178,17 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
             }
         }
         // A detected bin against the one the scene records, where it does.
-        let agreement = match (&prior, recorded_bin(&a.dataset, &a.split, f)) {
-            (BinPrior::Detect, Ok(rec)) => {
+        let recorded = match prior {
+            BinPrior::Detect => recorded_bin(&a.dataset, &a.split, f).ok(),
+            _ => None,
+        };
+        let agreement = match recorded {
+            Some(rec) => {
                 let rec = localize_bin(&df, &BinPrior::Calibrated(rec), &params.bin)?;
                 let targets: Vec<&Vec<u32>> = gts.iter().zip(&is_target).filter(|(_, t)| **t).map(|(g, _)| g).collect();
                 Some(bins.add(&det, &rec, &targets))
             }
-            _ => None,
+            None => None,
         };
         let s = segs.len();
         let g = is_target.iter().filter(|&&t| t).count();
