@@ -383,7 +383,7 @@ pub fn pick_first(
         if let Some((b, _)) = &tried.best {
             let bound = queue
                 .iter()
-                .map(|wt| rank_bound(&pick.params, bin, wt.prior.top_m + pf.height_allowance_m, pf.waiting_score))
+                .map(|wt| rank_bound(&pick.params, scene.bin, wt.prior.top_m + pf.height_allowance_m, pf.waiting_score))
                 .fold(f64::NEG_INFINITY, f64::max);
             tracing::debug!(
                 rank = b.rank,

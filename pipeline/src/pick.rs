@@ -216,7 +216,8 @@ pub fn pick_in_frame(
         return no(NoPickReason::NoParts, text, Some(det), 0);
     }
     let scene_points = obstacle_points(df, &det);
-    let scene = PickScene { points_in_camera: &scene_points, bin: &det.bin, base_from_camera, depth: Some(df) };
+    let walls = det.grasp_box(params.bin.detected_wall_margin_m);
+    let scene = PickScene { points_in_camera: &scene_points, bin: &walls, base_from_camera, depth: Some(df) };
     let (mut reused, mut recall, mut searched, mut found_after, mut repeats_of_misses, mut ambiguous) =
         (0, None, 0, None, 0, 0);
     let mut seed_crops = 0;

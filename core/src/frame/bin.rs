@@ -62,6 +62,9 @@ pub struct BinParams {
     /// Pixel stride when sampling points for the floor fit.
     pub stride: u32,
     pub seed: u64,
+    /// A detected bin's walls are kept this much taller, and this much
+    /// further in, for the grasp checks ([`BinDetection::grasp_box`]).
+    pub detected_wall_margin_m: f64,
 }
 
 impl Default for BinParams {
@@ -75,6 +78,7 @@ impl Default for BinParams {
             floor_clearance_m: 0.004,
             stride: 4,
             seed: 0xb1a,
+            detected_wall_margin_m: 0.005,
         }
     }
 }
@@ -322,6 +326,28 @@ pub struct BinDetection {
     pub roi_pixels: usize,
     /// Whether the box came from calibration (true) or detection.
     pub calibrated: bool,
+}
+
+impl BinDetection {
+    /// The box the grasp checks keep the gripper out of. A calibrated box
+    /// as it is: the cell's judge and the daemon agree on it. A detected
+    /// one stands where the depth shows it, within a millimetre or two
+    /// (its wall height is found 0.5–1 mm low in most frames of the dev
+    /// and val suites): its walls are `margin_m` taller and each `margin_m`
+    /// further in, so that a grasp passing a wall by a hair in the measured
+    /// box is not one that grazes the real wall. A detected bin whose walls
+    /// showed no top keeps them without one (as tall as any gripper).
+    pub fn grasp_box(&self, margin_m: f64) -> BinBox {
+        if self.calibrated {
+            return self.bin;
+        }
+        let [ix, iy, iz] = self.bin.inner_m;
+        let m = margin_m.max(0.0);
+        BinBox {
+            camera_from_bin: self.bin.camera_from_bin,
+            inner_m: [(ix - 2.0 * m).max(0.0), (iy - 2.0 * m).max(0.0), if iz > 0.0 { iz + m } else { 0.0 }],
+        }
+    }
 }
 
 /// Finds the bin in `frame` and the ROI of pixels that can be parts.
@@ -606,13 +632,60 @@ fn finish_detection(
     // Samples are `stride` pixels apart: the true edge lies up to one
     // spacing beyond the outermost sample, half a spacing on average.
     let spacing = s as f64 * floor.offset.abs() / frame.intrinsics.fx;
-    let (min, max) = walls_beyond(frame, &floor, &origin, [&x_axis, &y_axis], (min, max), 0.25 * spacing, params);
+    let upright: Vec<(Point3<f64>, Vector3<f64>)> = upright_points(frame, &floor, params, 4).collect();
+    let axes = [&x_axis, &y_axis];
+    let (min, max) = walls_beyond(&upright, &origin, axes, (min, max), 0.25 * spacing);
     let centre2 = (min + max) / 2.0;
     let centre = origin + x_axis * centre2.x + y_axis * centre2.y;
     let rot = Rotation3::from_basis_unchecked(&[x_axis, y_axis, z_axis]);
     let camera_from_bin = Rigid3::from_parts(centre.coords.into(), UnitQuaternion::from_rotation_matrix(&rot));
     let size = max - min + Vector2::repeat(0.5 * spacing);
-    Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, 0.0] })
+    let half = Vector2::repeat(0.25 * spacing);
+    let height = rim_height(&upright, &floor, &origin, axes, (min - half, max + half));
+    Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, height] })
+}
+
+/// The walls' height above the floor: the top of their inner faces, which
+/// a camera over the bin sees down to where the pile hides them. Per side,
+/// the upright points facing the centre within 8 mm of the wall's plane;
+/// the 99th percentile of their heights; the highest of the sides with at
+/// least 100 such points, since a gripper must clear the tallest wall.
+/// 0, which the grasp checks read as walls without a top, when no side
+/// shows its face.
+fn rim_height(
+    upright: &[(Point3<f64>, Vector3<f64>)],
+    floor: &crate::geometry::plane::Plane,
+    origin: &Point3<f64>,
+    axes: [&Vector3<f64>; 2],
+    (min, max): (Vector2<f64>, Vector2<f64>),
+) -> f64 {
+    const BAND_M: f64 = 0.008;
+    const MIN_SUPPORT: usize = 100;
+    let mut heights: [Vec<f64>; 4] = Default::default();
+    for (p, n) in upright {
+        for (k, axis) in axes.iter().enumerate() {
+            let along = (p - origin).dot(axis);
+            let facing = n.dot(axis);
+            let (side, off) = if facing < -0.9 {
+                (2 * k + 1, along - max[k])
+            } else if facing > 0.9 {
+                (2 * k, min[k] - along)
+            } else {
+                continue;
+            };
+            if off.abs() <= BAND_M {
+                heights[side].push(floor.signed_distance(p));
+            }
+        }
+    }
+    heights
+        .iter_mut()
+        .filter(|h| h.len() >= MIN_SUPPORT)
+        .map(|h| {
+            h.sort_by(f64::total_cmp);
+            h[((h.len() - 1) as f64 * 0.99).round() as usize]
+        })
+        .fold(0.0, f64::max)
 }
 
 /// The floor's outline moved out to the walls where parts hide the floor in
@@ -623,13 +696,11 @@ fn finish_detection(
 /// `inset`, the half spacing the caller adds back); a side without clear
 /// wall evidence, or whose wall agrees with the floor, keeps the floor's.
 fn walls_beyond(
-    frame: &DepthFrame,
-    floor: &crate::geometry::plane::Plane,
+    upright: &[(Point3<f64>, Vector3<f64>)],
     origin: &Point3<f64>,
     axes: [&Vector3<f64>; 2],
     (mut min, mut max): (Vector2<f64>, Vector2<f64>),
     inset: f64,
-    params: &BinParams,
 ) -> (Vector2<f64>, Vector2<f64>) {
     const BIN_M: f64 = 0.002;
     const REACH_M: f64 = 0.25;
@@ -637,7 +708,7 @@ fn walls_beyond(
     // Histograms of wall candidates beyond each side: [x−, x+, y−, y+].
     let n_bins = (REACH_M / BIN_M) as usize;
     let mut votes = vec![vec![0.0f64; n_bins]; 4];
-    for (p, n) in upright_points(frame, floor, params, 4) {
+    for (p, n) in upright {
         for (k, axis) in axes.iter().enumerate() {
             let along = (p - origin).dot(axis);
             let facing = n.dot(axis);
@@ -958,7 +1029,8 @@ mod tests {
     }
 
     /// [`frame_tops`]'s bin, square to the camera and turned 20°, is
-    /// detected whole: its floor at 1.0 m, its inner size 0.3 × 0.2 m.
+    /// detected whole: its floor at 1.0 m, its inner size 0.3 × 0.2 m, its
+    /// walls 0.3 m high.
     fn detects_the_whole_bin(tops: &[Top]) {
         for rot in [0.0, 20.0] {
             let f = frame_tops(rot, tops);
@@ -967,7 +1039,26 @@ mod tests {
             let ([a, b], z) = ([ix.max(iy), ix.min(iy)], det.bin.camera_from_bin.translation.vector.z);
             assert!((z - 1.0).abs() < 0.002, "rotation {rot}°: floor at {z}");
             assert!((a - 0.3).abs() < 0.01 && (b - 0.2).abs() < 0.01, "rotation {rot}°: inner {a} × {b}");
+            // The walls stand from the floor at 1.0 m to the rim at 0.7 m.
+            let h = det.bin.inner_m[2];
+            assert!((h - 0.3).abs() < 0.01, "rotation {rot}°: walls {h} m high");
         }
+    }
+
+    #[test]
+    fn a_detected_bin_keeps_the_gripper_further_from_its_walls_than_a_calibrated_one() {
+        let f = frame_tops(0.0, &[]);
+        let det = localize_bin(&f, &BinPrior::Detect, &BinParams::default()).expect("bin");
+        let [ix, iy, iz] = det.bin.inner_m;
+        let [gx, gy, gz] = det.grasp_box(0.005).inner_m;
+        assert!((ix - gx - 0.01).abs() < 1e-12 && (iy - gy - 0.01).abs() < 1e-12, "{ix} {iy} → {gx} {gy}");
+        assert!((gz - iz - 0.005).abs() < 1e-12, "{iz} → {gz}");
+        assert_eq!(det.grasp_box(0.005).camera_from_bin, det.bin.camera_from_bin);
+        let cal = localize_bin(&f, &BinPrior::Calibrated(det.bin), &BinParams::default()).expect("bin");
+        assert_eq!(cal.grasp_box(0.005), cal.bin);
+        // Walls without a top stay without one.
+        let open = BinDetection { bin: BinBox { inner_m: [ix, iy, 0.0], ..det.bin }, ..det };
+        assert_eq!(open.grasp_box(0.005).inner_m[2], 0.0);
     }
 
     #[test]

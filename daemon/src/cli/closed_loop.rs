@@ -216,7 +216,7 @@ pub fn run_cell(
                     }
                     let truth = match &result.detection {
                         Some(det) => {
-                            match truth_pick(&capture.depth, det, &truths, part, settings, &base_from_camera) {
+                            match truth_pick(&capture.depth, det, &truths, part, settings, &base_from_camera, params) {
                                 Ok(c) => {
                                     run.nopicks_truth_pickable += 1;
                                     let t = &truths[c.candidate];
@@ -435,9 +435,11 @@ fn truth_pick(
     part: &zerobp_pipeline::PickablePart,
     settings: &PickSettings,
     base_from_camera: &Rigid3,
+    params: &PipelineParams,
 ) -> Result<PickChoice, GraspHurdle> {
     let points = obstacle_points(depth, det);
-    let scene = PickScene { points_in_camera: &points, bin: &det.bin, base_from_camera, depth: Some(depth) };
+    let walls = det.grasp_box(params.bin.detected_wall_margin_m);
+    let scene = PickScene { points_in_camera: &points, bin: &walls, base_from_camera, depth: Some(depth) };
     let cands: Vec<PoseCandidate> =
         truths.iter().map(|t| PoseCandidate { model_id: 0, camera_from_model: *t, score: 1.0 }).collect();
     choose_grasp(&cands, &part.pick, &part.gripper, &scene, &settings.params).map_err(|np| np.reason)

@@ -98,9 +98,9 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
     let mut matched_or_piece = 0usize;
     let mut bins = BinScore::default();
     println!(
-        "| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms | bin floor off, mm | bin ROI IoU |"
+        "| scene | image | segments | targets | targets matched (IoU ≥ 0.5) | precision | recall | ms | bin floor off, mm | bin ROI IoU | bin walls mm (recorded) |"
     );
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (n, f) in frames.iter().enumerate() {
         let prior = if a.calibrated_bin {
             BinPrior::Calibrated(recorded_bin(&a.dataset, &a.split, f)?)
@@ -198,8 +198,12 @@ pub fn run(a: &SegmentArgs) -> Result<()> {
         n_gt += g;
         let (floor, iou) =
             agreement.map_or(("–".into(), "–".into()), |(off, iou)| (format!("{off:+.1}"), format!("{iou:.2}")));
+        let walls = match recorded {
+            Some(rec) => format!("{:.1} ({:.1})", det.bin.inner_m[2] * 1e3, rec.inner_m[2] * 1e3),
+            None => "–".into(),
+        };
         println!(
-            "| {} | {} | {s} | {g} | {m} | {:.2} | {:.2} | {:.0} | {floor} | {iou} |",
+            "| {} | {} | {s} | {g} | {m} | {:.2} | {:.2} | {:.0} | {floor} | {iou} | {walls} |",
             f.scene_id,
             f.im_id,
             m_any as f64 / s.max(1) as f64,
@@ -238,6 +242,9 @@ struct BinScore {
     /// (mm, positive: the detected floor is nearer the camera), the IoU of
     /// the two ROIs.
     frames: Vec<(f64, f64)>,
+    /// Per frame whose walls were seen (a detected height above 0): the
+    /// detected wall height less the recorded one, mm.
+    walls_mm: Vec<f64>,
     /// Top-layer target pixels: all, inside the detected ROI, inside the
     /// recorded one.
     target_px: [usize; 3],
@@ -263,6 +270,9 @@ impl BinScore {
             self.target_px[2] += t.iter().filter(|&&i| rec.roi[i as usize]).count();
         }
         self.frames.push((off, iou));
+        if det.bin.inner_m[2] > 0.0 {
+            self.walls_mm.push((det.bin.inner_m[2] - rec.bin.inner_m[2]) * 1e3);
+        }
         (off, iou)
     }
 
@@ -276,8 +286,18 @@ impl BinScore {
         offs.sort_by(f64::total_cmp);
         ious.sort_by(f64::total_cmp);
         let px = |k: usize| self.target_px[k] as f64 / self.target_px[0].max(1) as f64 * 100.0;
+        let mut walls: Vec<f64> = self.walls_mm.iter().map(|w| w.abs()).collect();
+        walls.sort_by(f64::total_cmp);
+        let walls = match (walls.get(walls.len() / 2), walls.last()) {
+            (Some(m), Some(w)) => format!(
+                "; wall height found in {} frames, off by {m:.1} mm median, {w:.1} mm worst ({} frames too low)",
+                walls.len(),
+                self.walls_mm.iter().filter(|w| **w < 0.0).count()
+            ),
+            _ => "; no wall height found".to_string(),
+        };
         Some(format!(
-            "bin detected against the recorded box: right (floor within {} mm, ROI IoU ≥ {}) in {right} of {} frames{}; floor off by {:.1} mm median, {:.1} mm worst; ROI IoU {:.3} median, {:.3} lowest; top-layer target pixels inside the ROI {:.1} % (recorded box {:.1} %)",
+            "bin detected against the recorded box: right (floor within {} mm, ROI IoU ≥ {}) in {right} of {} frames{}; floor off by {:.1} mm median, {:.1} mm worst; ROI IoU {:.3} median, {:.3} lowest; top-layer target pixels inside the ROI {:.1} % (recorded box {:.1} %){walls}",
             Self::FLOOR_MM,
             Self::ROI_IOU,
             self.frames.len() + self.failed,
