@@ -645,6 +645,30 @@ fn finish_detection(
     Ok(BinBox { camera_from_bin, inner_m: [size.x, size.y, height] })
 }
 
+/// The sides of the rectangle `min`–`max` (along `axes` from `origin`)
+/// whose inner face an upright point with normal `n` could be part of,
+/// with how far beyond that side it lies (negative: inside): beyond the
+/// max side facing back in (−axis), beyond the min side facing +axis.
+/// Sides are numbered [x−, x+, y−, y+].
+fn facing_sides<'a>(
+    p: &'a Point3<f64>,
+    n: &'a Vector3<f64>,
+    origin: &'a Point3<f64>,
+    axes: [&'a Vector3<f64>; 2],
+    (min, max): (&'a Vector2<f64>, &'a Vector2<f64>),
+) -> impl Iterator<Item = (usize, f64)> + 'a {
+    axes.into_iter().enumerate().filter_map(move |(k, axis)| {
+        let (along, facing) = ((p - origin).dot(axis), n.dot(axis));
+        if facing < -0.9 {
+            Some((2 * k + 1, along - max[k]))
+        } else if facing > 0.9 {
+            Some((2 * k, min[k] - along))
+        } else {
+            None
+        }
+    })
+}
+
 /// The walls' height above the floor: the top of their inner faces, which
 /// a camera over the bin sees down to where the pile hides them. Per side,
 /// the upright points facing the centre within 8 mm of the wall's plane;
@@ -663,16 +687,7 @@ fn rim_height(
     const MIN_SUPPORT: usize = 100;
     let mut heights: [Vec<f64>; 4] = Default::default();
     for (p, n) in upright {
-        for (k, axis) in axes.iter().enumerate() {
-            let along = (p - origin).dot(axis);
-            let facing = n.dot(axis);
-            let (side, off) = if facing < -0.9 {
-                (2 * k + 1, along - max[k])
-            } else if facing > 0.9 {
-                (2 * k, min[k] - along)
-            } else {
-                continue;
-            };
+        for (side, off) in facing_sides(p, n, origin, axes, (&min, &max)) {
             if off.abs() <= BAND_M {
                 heights[side].push(floor.signed_distance(p));
             }
@@ -709,19 +724,8 @@ fn walls_beyond(
     let n_bins = (REACH_M / BIN_M) as usize;
     let mut votes = vec![vec![0.0f64; n_bins]; 4];
     for (p, n) in upright {
-        for (k, axis) in axes.iter().enumerate() {
-            let along = (p - origin).dot(axis);
-            let facing = n.dot(axis);
-            // Beyond the max side facing back in (−axis), or beyond
-            // the min side facing +axis; from 20 mm inside the floor's
-            // edge outwards.
-            let (side, beyond) = if facing < -0.9 {
-                (2 * k + 1, along - max[k])
-            } else if facing > 0.9 {
-                (2 * k, min[k] - along)
-            } else {
-                continue;
-            };
+        // From 20 mm inside the floor's edge outwards.
+        for (side, beyond) in facing_sides(p, n, origin, axes, (&min, &max)) {
             let b = ((beyond + 0.02) / BIN_M).floor();
             if b >= 0.0 && (b as usize) < n_bins {
                 votes[side][b as usize] += 1.0;
