@@ -73,6 +73,12 @@ pub struct LearnedParams {
     /// …and of those, the ones that agree best after it get the fine pass
     /// (`>= icp_starts`: all of them).
     pub fine_starts: usize,
+    /// ICP runs on the scene instance resampled at this voxel (a fraction
+    /// of the diameter; 0: the network's stage 0, 0.025). At FPFH's 0.03
+    /// it has 0.69× the points, and the coarse ICP pass, most of the
+    /// backend's host time, costs that much less; the dev suite's AR is
+    /// the same (0.803 against 0.802, BENCHMARKS.md session 33).
+    pub icp_voxel_frac: f64,
     /// Random subsets tried when a scene instance does not fit.
     pub subset_tries: usize,
     /// Seed of those subsets.
@@ -89,6 +95,7 @@ impl Default for LearnedParams {
             inlier_voxels: 1.5,
             icp_starts: 32,
             fine_starts: 8,
+            icp_voxel_frac: 0.03,
             subset_tries: 6,
             seed: 0x5eed,
         }
@@ -395,6 +402,21 @@ fn scene_pyramid(
     Err(LearnedError::SceneTooLarge { tries: params.subset_tries, last })
 }
 
+/// The scene points ICP refines on: stage 0 (`voxel0_m`) resampled at
+/// `params.icp_voxel_frac` of the diameter `d` where that is coarser.
+fn icp_points<'a>(
+    scene0: &'a [Point3<f64>],
+    d: f64,
+    voxel0_m: f64,
+    params: &LearnedParams,
+) -> std::borrow::Cow<'a, [Point3<f64>]> {
+    let voxel = params.icp_voxel_frac * d;
+    match (voxel > voxel0_m).then(|| voxel_subsample(scene0, voxel)) {
+        Some(Ok(v)) => std::borrow::Cow::Owned(v.points),
+        _ => std::borrow::Cow::Borrowed(scene0),
+    }
+}
+
 /// Registers the scene instance `scene_points` (camera frame, metres) to
 /// `model` with the learned network. Returns `camera_from_model`, as
 /// `zerobp_core::registration::pac::register` does.
@@ -522,7 +544,7 @@ pub fn register_report(
     let t4 = Instant::now();
     let refine = RefineModel { points: &model.points0, normals: &model.normals0, tree: &model.tree0 };
     let best = refine_hypotheses(
-        &scene0,
+        &icp_points(&scene0, d, model.voxel0_m, params),
         &refine,
         &scored,
         model.voxel0_m,
@@ -585,6 +607,21 @@ impl Registrar for LearnedRegistrar {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn icp_runs_on_the_scene_resampled_at_its_own_voxel() {
+        // A 40 × 40 grid at 2.5 mm (stage 0 of a 0.1 m part at 0.025·d).
+        let grid: Vec<_> =
+            (0..1600).map(|i| Point3::new(f64::from(i % 40) * 0.0025, f64::from(i / 40) * 0.0025, 0.5)).collect();
+        let params = LearnedParams::default();
+        let coarse = icp_points(&grid, 0.1, 0.0025, &params);
+        // At 3 mm the 2.5 mm rows fall 5 to 6 in a voxel row: 34 × 34.
+        assert!(coarse.len() < grid.len() * 3 / 4 && coarse.len() > grid.len() / 2, "{}", coarse.len());
+        let off = LearnedParams { icp_voxel_frac: 0.0, ..params };
+        assert_eq!(icp_points(&grid, 0.1, 0.0025, &off).len(), grid.len());
+        let finer = LearnedParams { icp_voxel_frac: 0.02, ..params };
+        assert_eq!(icp_points(&grid, 0.1, 0.0025, &finer).len(), grid.len());
+    }
 
     #[test]
     fn patches_keep_the_nearest() {
