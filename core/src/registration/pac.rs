@@ -431,6 +431,52 @@ pub fn register(
     backend: &dyn DescriptorBackend,
     params: &PacParams,
 ) -> Result<PacResult, PacError> {
+    let h = hypotheses(model, scene_points, backend, params)?;
+    refine(model, &h.points, &h.scored, params)
+}
+
+/// [`register`] with `extra` pose hypotheses (`camera_from_model`, best
+/// first) from another backend pooled with FPFH's: the two lists taken in
+/// turn, `extra`'s first, so that ICP's distinct starts
+/// ([`PacParams::icp_starts`]) come about half from each, and one ICP pass
+/// and one two-sided agreement decide among them all. With no `extra` it is
+/// [`register`], exactly.
+pub fn register_pooled(
+    model: &PacModel,
+    scene_points: &[Point3<f64>],
+    backend: &dyn DescriptorBackend,
+    params: &PacParams,
+    extra: &[Rigid3],
+) -> Result<PacResult, PacError> {
+    let h = hypotheses(model, scene_points, backend, params)?;
+    let from_centred = Rigid3::translation(model.centroid.x, model.centroid.y, model.centroid.z);
+    let mut pooled: Vec<(Rigid3, usize)> = Vec::with_capacity(h.scored.len() + extra.len());
+    let mut ours = h.scored.iter();
+    let mut theirs = extra.iter().map(|camera_from_model| (camera_from_model * from_centred, 0));
+    loop {
+        match (theirs.next(), ours.next()) {
+            (None, None) => break,
+            (a, b) => pooled.extend(a.into_iter().chain(b.copied())),
+        }
+    }
+    refine(model, &h.points, &pooled, params)
+}
+
+/// FPFH's pose hypotheses for one scene instance, before ICP.
+struct Hypotheses {
+    /// The instance at the model's voxel (camera frame).
+    points: Vec<Point3<f64>>,
+    /// `camera_from_centred` with its inliers among a few hundred probes,
+    /// best first.
+    scored: Vec<(Rigid3, usize)>,
+}
+
+fn hypotheses(
+    model: &PacModel,
+    scene_points: &[Point3<f64>],
+    backend: &dyn DescriptorBackend,
+    params: &PacParams,
+) -> Result<Hypotheses, PacError> {
     let voxel = model.voxel_m;
     let vs = voxel_subsample(scene_points, voxel).map_err(|_| PacError::TooFewPoints { found: 0, required: 20 })?;
     if vs.points.len() < 20 {
@@ -472,17 +518,28 @@ pub fn register(
     let count = |points: &[Point3<f64>], model_from_scene: &Rigid3| {
         model.inliers.count_within_or_tree(&model.tree, points, model_from_scene, thr)
     };
+    // None at all is [`refine`]'s `NoHypothesis`.
     let mut scored: Vec<(Rigid3, usize)> = hypotheses.iter().map(|h| (*h, count(&probe, &h.inverse()))).collect();
-    if scored.is_empty() {
-        return Err(PacError::NoHypothesis);
-    }
     scored.sort_by_key(|s| std::cmp::Reverse(s.1));
+    Ok(Hypotheses { points: scene.points, scored })
+}
 
+/// ICP from the hypotheses `scored` (`camera_from_centred`, best first) on
+/// the instance `points` at the model's voxel; the best refined start.
+fn refine(
+    model: &PacModel,
+    points: &[Point3<f64>],
+    scored: &[(Rigid3, usize)],
+    params: &PacParams,
+) -> Result<PacResult, PacError> {
+    let voxel = model.voxel_m;
+    let thr = params.inlier_voxels * voxel;
+    let m = &model.side;
     let refine = RefineModel { points: &m.points, normals: &m.normals, tree: &model.tree };
     let best = refine_hypotheses(
-        &scene.points,
+        points,
         &refine,
-        &scored,
+        scored,
         voxel,
         thr,
         model.diameter_m,
@@ -492,11 +549,12 @@ pub fn register(
     .next()
     .ok_or(PacError::NoHypothesis)?;
     let to_model = Rigid3::translation(-model.centroid.x, -model.centroid.y, -model.centroid.z);
-    let inliers_final = count(&scene.points, &best.camera_from_centred.inverse());
+    let inliers_final =
+        model.inliers.count_within_or_tree(&model.tree, points, &best.camera_from_centred.inverse(), thr);
     Ok(PacResult {
         camera_from_model: best.camera_from_centred * to_model,
         inliers: inliers_final,
-        inlier_fraction: inliers_final as f64 / scene.points.len() as f64,
+        inlier_fraction: inliers_final as f64 / points.len() as f64,
         icp: best.icp,
     })
 }
@@ -748,6 +806,62 @@ mod tests {
             }
         }
         assert!(ok >= 2, "only {ok} of 3 views registered");
+    }
+
+    /// Descriptors that say nothing: every scene point alike, so FPFH's
+    /// matches (and its hypotheses) are arbitrary.
+    struct Blind;
+
+    impl DescriptorBackend for Blind {
+        fn name(&self) -> &str {
+            "blind"
+        }
+
+        fn describe(&self, points: &[Point3<f64>], _: &[Vector3<f64>], _: f64) -> Vec<Vec<f32>> {
+            vec![vec![1.0, 0.0]; points.len()]
+        }
+    }
+
+    #[test]
+    fn pooled_hypotheses_are_refined_with_fpfhs_own() {
+        let mesh = bracket();
+        let d = mesh.diameter();
+        let samples = mesh.sample_surface(20_000, 1);
+        let p = PacParams::default();
+        let model = PacModel::new(&samples.points, &samples.normals, d, &FpfhBackend, &p).expect("model");
+        let poses = [
+            Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
+            Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
+            Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
+        ];
+        let right =
+            |r: &PacResult, truth: &Rigid3| crate::metrics::add(mesh.vertices(), &r.camera_from_model, truth) < 0.1 * d;
+        let (mut blind_alone, mut blind_pooled, mut misled) = (0, 0, 0);
+        for truth in poses {
+            let scene = view(&mesh, &truth);
+            // Nothing pooled: FPFH's registration, exactly.
+            let plain = register(&model, &scene, &FpfhBackend, &p).expect("registers");
+            assert_eq!(register_pooled(&model, &scene, &FpfhBackend, &p, &[]).expect("registers"), plain);
+            // Descriptors that match nothing, and one hypothesis 6° and
+            // 5 mm off the truth from the other backend: ICP settles it.
+            let near = truth * Rigid3::new(Vector3::new(0.005, 0.0, 0.0), Vector3::new(0.0, 0.1, 0.0));
+            blind_alone += usize::from(register(&model, &scene, &Blind, &p).is_ok_and(|r| right(&r, &truth)));
+            let pooled = register_pooled(&model, &scene, &Blind, &p, &[near]).expect("registers");
+            blind_pooled += usize::from(right(&pooled, &truth));
+            // Turned far off in place, the other backend's hypotheses do
+            // not displace FPFH's right answer: one agreement judges them all.
+            let far: Vec<Rigid3> = (0..40)
+                .map(|k| {
+                    truth
+                        * Rigid3::new(Vector3::new(0.0, 0.0, 0.001 * k as f64), Vector3::new(0.1 * k as f64, 2.0, 0.0))
+                })
+                .collect();
+            let pooled = register_pooled(&model, &scene, &FpfhBackend, &p, &far).expect("registers");
+            misled += usize::from(right(&plain, &truth) && !right(&pooled, &truth));
+        }
+        assert_eq!(blind_pooled, 3, "the other backend's near hypothesis was lost");
+        assert!(blind_alone < 3, "blind descriptors registered every view: the test proves nothing");
+        assert_eq!(misled, 0, "far-off hypotheses displaced FPFH's right answer");
     }
 
     #[test]
