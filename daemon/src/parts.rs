@@ -54,7 +54,7 @@ pub fn part_from_body(
     if let Some(g) = graphs {
         // A part the network cannot take (e.g. its pyramid exceeds the
         // model sizes) keeps the FPFH backend.
-        if let Err(e) = part.use_learned(g, &view, what) {
+        if let Err(e) = part.use_learned(g, &view, params, what) {
             tracing::warn!(part = %what, error = %e, "learned backend unavailable for this part, using FPFH");
         }
     }

@@ -44,5 +44,5 @@ pub use boundary::{
 };
 pub use graphs::{GraphError, Input, PacGraphs, SessionOptions};
 pub use manifest::{DEFAULT_MANIFEST, Manifest, ManifestError, Precision};
-pub use register::{LearnedError, LearnedModel, LearnedParams, LearnedRegistrar, register};
+pub use register::{LearnedError, LearnedModel, LearnedParams, LearnedRegistrar, PooledRegistrar, register};
 pub use runtime::{INSTALL_LIBRARY, RuntimeError, VENV_LIBRARY, init_runtime, locate_library};

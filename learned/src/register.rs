@@ -51,8 +51,9 @@ pub enum LearnedError {
     OutputSize { name: String, found: usize, expected: usize },
 }
 
-/// Settings of the host side.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Settings of the host side (the pipeline's `[learned]` section).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LearnedParams {
     /// Pairs per weighted SVD (training used 64).
     pub top_k: usize,
@@ -79,6 +80,19 @@ pub struct LearnedParams {
     /// backend's host time, costs that much less; the dev suite's AR is
     /// the same (0.803 against 0.802, BENCHMARKS.md session 33).
     pub icp_voxel_frac: f64,
+    /// The pipeline registers with the network's hypotheses pooled with
+    /// FPFH's ([`PooledRegistrar`]) instead of the network alone with FPFH
+    /// as a second opinion: one ICP pass and one twin judgement per
+    /// instance where the second opinion ran both backends in full on most
+    /// of them. On the dev suite (bin detected) AR 0.794 and pick
+    /// precision 0.983 against 0.803 and 0.967, in 0.87× the time
+    /// (BENCHMARKS.md, session 34).
+    pub pooled: bool,
+    /// The pooled ICP pass's distinct starts (the coarse pass), taken from
+    /// the two backends' lists in turn; FPFH's `fine_starts` of them get
+    /// the fine pass. 32 gave AR 0.778 on the dev suite, 48 0.794, 64
+    /// 0.797 for 1.25× the time of 48.
+    pub pooled_starts: usize,
     /// Random subsets tried when a scene instance does not fit.
     pub subset_tries: usize,
     /// Seed of those subsets.
@@ -96,6 +110,8 @@ impl Default for LearnedParams {
             icp_starts: 32,
             fine_starts: 8,
             icp_voxel_frac: 0.03,
+            pooled: true,
+            pooled_starts: 48,
             subset_tries: 6,
             seed: 0x5eed,
         }
@@ -429,6 +445,33 @@ pub fn register(
     register_report(model, scene_points, graphs, params).map(|r| r.result)
 }
 
+/// The network's pose hypotheses for the scene instance `scene_points`
+/// (camera frame, metres): `camera_from_model`, best first by their
+/// inliers on the network's stage 0, before any ICP — for a backend that
+/// refines them with hypotheses of its own
+/// (`zerobp_core::registration::pac::register_pooled`).
+pub fn pose_hypotheses(
+    model: &LearnedModel,
+    scene_points: &[Point3<f64>],
+    graphs: &PacGraphs,
+    params: &LearnedParams,
+) -> Result<Vec<Rigid3>, LearnedError> {
+    let h = hypotheses(model, scene_points, graphs, params, &mut Timings::default())?;
+    Ok(h.scored.iter().map(|(p, _)| p * h.to_model_frame).collect())
+}
+
+/// The network's side of a registration, before ICP.
+struct Hypotheses {
+    /// The scene instance at stage 0 (camera frame).
+    scene0: Vec<Point3<f64>>,
+    /// `camera_from_centred` with its inliers on `scene0`, best first.
+    scored: Vec<(Rigid3, usize)>,
+    /// `centred_from_model`.
+    to_model_frame: Rigid3,
+    subset: Option<(usize, usize)>,
+    coarse_poses: Vec<Rigid3>,
+}
+
 /// [`register`] with the subset used, the coarse poses and timings.
 pub fn register_report(
     model: &LearnedModel,
@@ -437,6 +480,51 @@ pub fn register_report(
     params: &LearnedParams,
 ) -> Result<LearnedReport, LearnedError> {
     let mut timings = Timings::default();
+    let Hypotheses { scene0, scored, to_model_frame, subset, coarse_poses } =
+        hypotheses(model, scene_points, graphs, params, &mut timings)?;
+    let d = model.diameter_m;
+    let thr = params.inlier_voxels * model.voxel0_m;
+    let count = |camera_from_centred: &Rigid3, thr: f64| {
+        model.grid0.count_within_or_tree(&model.tree0, &scene0, &camera_from_centred.inverse(), thr)
+    };
+
+    // ICP from the best distinct hypotheses; two-sided agreement picks the winner.
+    let t4 = Instant::now();
+    let refine = RefineModel { points: &model.points0, normals: &model.normals0, tree: &model.tree0 };
+    let best = refine_hypotheses(
+        &icp_points(&scene0, d, model.voxel0_m, params),
+        &refine,
+        &scored,
+        model.voxel0_m,
+        thr,
+        d,
+        IcpStarts { coarse: params.icp_starts, fine: params.fine_starts },
+    )
+    .into_iter()
+    .next()
+    .ok_or(LearnedError::NoHypothesis)?;
+    timings.icp_s = t4.elapsed().as_secs_f64();
+    let inliers = count(&best.camera_from_centred, thr);
+    Ok(LearnedReport {
+        result: PacResult {
+            camera_from_model: best.camera_from_centred * to_model_frame,
+            inliers,
+            inlier_fraction: inliers as f64 / scene0.len() as f64,
+            icp: best.icp,
+        },
+        subset,
+        coarse_poses,
+        timings,
+    })
+}
+
+fn hypotheses(
+    model: &LearnedModel,
+    scene_points: &[Point3<f64>],
+    graphs: &PacGraphs,
+    params: &LearnedParams,
+    timings: &mut Timings,
+) -> Result<Hypotheses, LearnedError> {
     let d = model.diameter_m;
     if scene_points.len() < 20 {
         return Err(LearnedError::TooFewPoints { found: scene_points.len(), required: 20 });
@@ -539,35 +627,7 @@ pub fn register_report(
     }
     scored.sort_by_key(|s| std::cmp::Reverse(s.1));
     timings.fine_s = t3.elapsed().as_secs_f64();
-
-    // ICP from the best distinct hypotheses; two-sided agreement picks the winner.
-    let t4 = Instant::now();
-    let refine = RefineModel { points: &model.points0, normals: &model.normals0, tree: &model.tree0 };
-    let best = refine_hypotheses(
-        &icp_points(&scene0, d, model.voxel0_m, params),
-        &refine,
-        &scored,
-        model.voxel0_m,
-        thr,
-        d,
-        IcpStarts { coarse: params.icp_starts, fine: params.fine_starts },
-    )
-    .into_iter()
-    .next()
-    .ok_or(LearnedError::NoHypothesis)?;
-    timings.icp_s = t4.elapsed().as_secs_f64();
-    let inliers = count(&best.camera_from_centred, thr);
-    Ok(LearnedReport {
-        result: PacResult {
-            camera_from_model: best.camera_from_centred * to_model_frame,
-            inliers,
-            inlier_fraction: inliers as f64 / scene0.len() as f64,
-            icp: best.icp,
-        },
-        subset,
-        coarse_poses,
-        timings,
-    })
+    Ok(Hypotheses { scene0, scored, to_model_frame, subset, coarse_poses })
 }
 
 /// The learned network behind the registration seam: the shared sessions,
@@ -601,6 +661,51 @@ impl Registrar for LearnedRegistrar {
 
     fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
         Ok(register(&self.model, scene_points, &self.graphs, &self.params)?)
+    }
+}
+
+/// The network and FPFH as one backend: the network's hypotheses
+/// ([`pose_hypotheses`]) pooled with FPFH's, refined by one ICP pass on
+/// FPFH's side of the part (`zerobp_core::registration::pac::register_pooled`).
+/// One registration and one twin judgement per instance, where the learned
+/// backend with FPFH's second opinion runs both backends in full on every
+/// instance that verifies below `verify.second_opinion_below`. When the
+/// network gives nothing (an instance too large for it, degenerate
+/// correspondences) this is FPFH's registration, exactly.
+#[derive(Debug)]
+pub struct PooledRegistrar {
+    pub learned: LearnedRegistrar,
+    pub fpfh: std::sync::Arc<zerobp_core::registration::pac::FpfhRegistrar>,
+    name: String,
+}
+
+impl PooledRegistrar {
+    pub fn new(learned: LearnedRegistrar, fpfh: std::sync::Arc<zerobp_core::registration::pac::FpfhRegistrar>) -> Self {
+        let name = format!("{}+fpfh", learned.name());
+        Self { learned, fpfh, name }
+    }
+}
+
+impl Registrar for PooledRegistrar {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn register(&self, scene_points: &[Point3<f64>]) -> Result<PacResult, RegistrationError> {
+        let l = &self.learned;
+        let extra = pose_hypotheses(&l.model, scene_points, &l.graphs, &l.params).unwrap_or_else(|e| {
+            tracing::debug!(error = %e, "no learned hypotheses, FPFH's alone");
+            Vec::new()
+        });
+        let f = &self.fpfh;
+        let params = zerobp_core::registration::pac::PacParams { icp_starts: l.params.pooled_starts, ..f.params };
+        Ok(zerobp_core::registration::pac::register_pooled(
+            &f.model,
+            scene_points,
+            &zerobp_core::registration::pac::FpfhBackend,
+            &params,
+            &extra,
+        )?)
     }
 }
 

@@ -404,3 +404,54 @@ fn registrations_side_by_side_match_one_after_another() {
         assert_eq!(side_by_side, in_turn);
     }
 }
+
+/// The network pooled with FPFH: its hypotheses and FPFH's refined in one
+/// ICP pass. On every view the pooled pose is right where either backend
+/// alone gets it right (ADD below 10 % of d, the benchmark's criterion),
+/// and the hypotheses it pooled are the network's own, best first.
+#[test]
+fn pooled_registration_is_right_where_either_backend_is() {
+    use nalgebra::Vector3;
+    use zerobp_core::geometry::transform::Rigid3;
+    use zerobp_core::registration::pac::{FpfhBackend, FpfhRegistrar, PacModel, PacParams, Registrar};
+    use zerobp_learned::register::{LearnedParams, pose_hypotheses};
+    use zerobp_learned::{LearnedModel, LearnedRegistrar, PooledRegistrar};
+
+    let mesh = l_bracket();
+    let d = mesh.diameter();
+    let samples = mesh.sample_surface(20_000, 1);
+    let Some((graphs, _)) = open(Precision::Int8) else { return };
+    let graphs = std::sync::Arc::new(graphs);
+    let params = LearnedParams::default();
+    let side = || LearnedModel::new(&graphs, &samples.points, &samples.normals, d, &params).expect("model side");
+    let pac = PacParams::default();
+    let fpfh = std::sync::Arc::new(FpfhRegistrar {
+        model: PacModel::new(&samples.points, &samples.normals, d, &FpfhBackend, &pac).expect("FPFH side"),
+        params: pac,
+    });
+    let alone = LearnedRegistrar::new(graphs.clone(), side(), params);
+    let pooled = PooledRegistrar::new(LearnedRegistrar::new(graphs.clone(), side(), params), fpfh.clone());
+    assert_eq!(pooled.name(), "pac-int8+fpfh");
+    let right = |r: &dyn Registrar, view: &[nalgebra::Point3<f64>], truth: &Rigid3| {
+        r.register(view)
+            .is_ok_and(|p| zerobp_core::metrics::add(mesh.vertices(), &p.camera_from_model, truth) < 0.1 * d)
+    };
+    let mut counts = [0usize; 3];
+    for truth in [
+        Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
+        Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
+        Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
+        Rigid3::new(Vector3::new(0.02, 0.01, 0.62), Vector3::new(0.0, 0.0, 1.5)),
+    ] {
+        let v = view(&mesh, &truth);
+        let hyps = pose_hypotheses(&pooled.learned.model, &v, &graphs, &params).expect("the network's hypotheses");
+        assert!(hyps.len() > params.hypotheses, "{} hypotheses", hyps.len());
+        let (a, f, p) = (right(&alone, &v, &truth), right(fpfh.as_ref(), &v, &truth), right(&pooled, &v, &truth));
+        println!("network alone {a}, FPFH alone {f}, pooled {p}");
+        assert!(p || !(a || f), "pooled wrong where one backend alone is right");
+        for (c, ok) in counts.iter_mut().zip([a, f, p]) {
+            *c += usize::from(ok);
+        }
+    }
+    assert!(counts[2] >= 3, "pooled right on {} of 4 views", counts[2]);
+}

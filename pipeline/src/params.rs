@@ -36,6 +36,8 @@ pub struct PipelineParams {
     pub pick_first: PickFirst,
     /// Reuse across cycles ([`crate::recall`]).
     pub reuse: Reuse,
+    /// The learned backend's host side, for parts that run it.
+    pub learned: zerobp_learned::LearnedParams,
 }
 
 /// How many registrations a frame gets.
@@ -321,7 +323,8 @@ pub struct Verify {
     /// A pose of the learned backend verifying below this score is
     /// registered again by the part's FPFH side, and the better verified of
     /// the two is kept (0 = only when the network gives no pose at all;
-    /// parts on FPFH alone have no second opinion).
+    /// parts on FPFH alone, or on the network pooled with FPFH
+    /// (`[learned] pooled`), have no second opinion).
     pub second_opinion_below: f64,
 }
 

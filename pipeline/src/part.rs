@@ -18,7 +18,7 @@ use zerobp_core::grasp::{Gripper, PickModel, PickParams};
 use zerobp_core::registration::pac::{
     DescriptorBlock, FpfhBackend, FpfhRegistrar, PacError, PacModel, Precomputed, Registrar, fpfh_cache_version,
 };
-use zerobp_learned::{LearnedModel, LearnedParams, LearnedRegistrar, PacGraphs};
+use zerobp_learned::{LearnedModel, LearnedRegistrar, PacGraphs, PooledRegistrar};
 
 use crate::params::{PipelineParams, Twins};
 
@@ -141,11 +141,12 @@ pub struct PartModel {
     pub principal_axes: Matrix3<f64>,
     pub diameter_m: f64,
     pub symmetries: Symmetries,
-    /// The FPFH side, kept for the learned backend's fallback.
+    /// The FPFH side, kept for the learned backend: pooled with it, or its
+    /// fallback and second opinion.
     fpfh: Arc<FpfhRegistrar>,
-    /// The part runs the learned backend, FPFH its fallback and second
-    /// opinion.
-    pub(crate) learned: bool,
+    /// The part runs the network alone, FPFH its fallback and second
+    /// opinion (`[learned] pooled = false`).
+    pub(crate) fpfh_second_opinion: bool,
 }
 
 impl PartModel {
@@ -195,26 +196,30 @@ impl PartModel {
             diameter_m: part.diameter_m,
             symmetries: part.symmetries.clone(),
             fpfh,
-            learned: false,
+            fpfh_second_opinion: false,
         })
     }
 
     /// Switches the part to the learned network (its backbone features from
     /// the part's cached blocks when they were made by this network, else
-    /// computed now), FPFH staying the fallback per instance. An error
-    /// leaves the part on FPFH.
+    /// computed now): pooled with FPFH's hypotheses (`[learned] pooled`,
+    /// the default), or alone with FPFH its fallback and second opinion
+    /// per instance. An error leaves the part on FPFH.
     pub fn use_learned(
         &mut self,
         graphs: &Arc<PacGraphs>,
         part: &PreparedPart<'_>,
+        params: &PipelineParams,
         what: &str,
     ) -> Result<(), PartError> {
-        let params = LearnedParams::default();
+        let lp = params.learned;
         let model =
-            LearnedModel::with_cache(graphs, part.samples, part.normals, part.diameter_m, &params, part.descriptors)
+            LearnedModel::with_cache(graphs, part.samples, part.normals, part.diameter_m, &lp, part.descriptors)
                 .map_err(|source| PartError::Learned { part: what.to_string(), source })?;
-        self.registrar = Box::new(LearnedRegistrar::new(graphs.clone(), model, params));
-        self.learned = true;
+        let learned = LearnedRegistrar::new(graphs.clone(), model, lp);
+        self.fpfh_second_opinion = !lp.pooled;
+        self.registrar =
+            if lp.pooled { Box::new(PooledRegistrar::new(learned, self.fpfh.clone())) } else { Box::new(learned) };
         Ok(())
     }
 
@@ -222,9 +227,10 @@ impl PartModel {
     /// too large for the network's fixed sizes, degenerate correspondences)
     /// or one that verifies poorly
     /// ([`crate::params::Verify::second_opinion_below`]): FPFH for a part
-    /// on the learned backend, none for a part on FPFH alone.
+    /// on the network alone, none for a part on FPFH alone or on the
+    /// network pooled with FPFH (which holds FPFH's hypotheses already).
     pub fn second_opinion(&self) -> Option<&dyn Registrar> {
-        self.learned.then(|| self.fpfh.as_ref() as &dyn Registrar)
+        self.fpfh_second_opinion.then(|| self.fpfh.as_ref() as &dyn Registrar)
     }
 
     /// The backend serving this part.

@@ -1402,7 +1402,7 @@ mod tests {
         // A learned backend that answers far off the part.
         let wrong = Rigid3::translation(0.3, 0.0, 0.0) * truth;
         model.registrar = Box::new(Answers(wrong));
-        model.learned = true;
+        model.fpfh_second_opinion = true;
         let mut params = PipelineParams::default();
         params.verify.second_opinion_below = 0.0;
         let alone = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
@@ -1421,7 +1421,7 @@ mod tests {
         let right = register_unsearched(&df, &pixels, &model, &params).expect("a pose");
         assert_eq!(right.found.0, truth);
         // A part on FPFH alone has no second opinion.
-        model.learned = false;
+        model.fpfh_second_opinion = false;
         assert!(model.second_opinion().is_none());
     }
 
