@@ -761,6 +761,24 @@ mod tests {
         mesh.sample_surface(6000, 9).facing_camera(camera_from_model)
     }
 
+    /// Three views of the bracket, 0.6–0.7 m from the camera.
+    fn poses() -> [Rigid3; 3] {
+        [
+            Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
+            Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
+            Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
+        ]
+    }
+
+    /// The bracket and its FPFH side at `params`.
+    fn bracket_model(params: &PacParams) -> (TriMesh, PacModel) {
+        let mesh = bracket();
+        let samples = mesh.sample_surface(20_000, 1);
+        let model =
+            PacModel::new(&samples.points, &samples.normals, mesh.diameter(), &FpfhBackend, params).expect("model");
+        (mesh, model)
+    }
+
     #[test]
     fn cached_descriptors_give_the_same_model_and_the_same_pose() {
         let mesh = bracket();
@@ -785,18 +803,10 @@ mod tests {
 
     #[test]
     fn registers_a_partial_view_of_an_asymmetric_part() {
-        let mesh = bracket();
+        let (mesh, model) = bracket_model(&PacParams::default());
         let d = mesh.diameter();
-        let samples = mesh.sample_surface(20_000, 1);
-        let model =
-            PacModel::new(&samples.points, &samples.normals, d, &FpfhBackend, &PacParams::default()).expect("model");
         let mut ok = 0;
-        let poses = [
-            Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
-            Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
-            Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
-        ];
-        for truth in poses {
+        for truth in poses() {
             let scene = view(&mesh, &truth);
             let r = register(&model, &scene, &FpfhBackend, &PacParams::default()).expect("registers");
             // The benchmark's criterion: ADD below 10 % of the diameter.
@@ -824,20 +834,13 @@ mod tests {
 
     #[test]
     fn pooled_hypotheses_are_refined_with_fpfhs_own() {
-        let mesh = bracket();
-        let d = mesh.diameter();
-        let samples = mesh.sample_surface(20_000, 1);
         let p = PacParams::default();
-        let model = PacModel::new(&samples.points, &samples.normals, d, &FpfhBackend, &p).expect("model");
-        let poses = [
-            Rigid3::new(Vector3::new(0.01, -0.02, 0.6), Vector3::new(0.3, 2.0, -0.4)),
-            Rigid3::new(Vector3::new(-0.05, 0.0, 0.7), Vector3::new(-1.2, 0.2, 0.9)),
-            Rigid3::new(Vector3::new(0.0, 0.03, 0.65), Vector3::new(2.5, -0.5, 0.1)),
-        ];
+        let (mesh, model) = bracket_model(&p);
+        let d = mesh.diameter();
         let right =
             |r: &PacResult, truth: &Rigid3| crate::metrics::add(mesh.vertices(), &r.camera_from_model, truth) < 0.1 * d;
         let (mut blind_alone, mut blind_pooled, mut misled) = (0, 0, 0);
-        for truth in poses {
+        for truth in poses() {
             let scene = view(&mesh, &truth);
             // Nothing pooled: FPFH's registration, exactly.
             let plain = register(&model, &scene, &FpfhBackend, &p).expect("registers");
