@@ -104,7 +104,8 @@ impl PacGraphs {
         GRAPHS.iter().map(|&g| (g, self.manifest.resolve(g, self.precision).map_or(Precision::Fp32, |r| r.1))).collect()
     }
 
-    /// Runs `graph` on `inputs` (by name; shapes from the manifest) and
+    /// Runs `graph` on `inputs` (by name; shapes from the manifest, the first
+    /// axis any row count up to it when the graphs take dynamic rows) and
     /// returns every output as f32, row-major.
     pub fn run(&self, graph: &str, inputs: Vec<(&str, Input)>) -> Result<BTreeMap<String, Vec<f32>>, GraphError> {
         let spec = self.manifest.graphs.get(graph).ok_or_else(|| ManifestError::Missing {
@@ -123,6 +124,16 @@ impl PacGraphs {
                 })?
                 .shape
                 .clone();
+            // With dynamic rows the first axis is any row count up to the
+            // manifest's (IO.md, "Row padding").
+            let mut shape = shape;
+            if self.manifest.dynamic_rows
+                && let Some(width) = Some(shape.iter().skip(1).product::<usize>()).filter(|&w| w > 0)
+                && data.len() % width == 0
+                && (1..=shape[0]).contains(&(data.len() / width))
+            {
+                shape[0] = data.len() / width;
+            }
             let expected: usize = shape.iter().product();
             if data.len() != expected {
                 return Err(GraphError::InputShape {

@@ -82,6 +82,10 @@ struct Raw {
     files: BTreeMap<String, FileSpec>,
     #[serde(default)]
     training_iterations: Option<u64>,
+    /// `"dynamic"`: every graph takes any row count up to `sizes`; absent:
+    /// the fixed sizes only.
+    #[serde(default)]
+    rows: Option<String>,
 }
 
 /// Which set of graph files to run.
@@ -103,6 +107,9 @@ pub struct Manifest {
     pub pyramid: PyramidParams,
     pub graphs: BTreeMap<String, GraphSpec>,
     pub training_iterations: Option<u64>,
+    /// The graphs take any row count up to [`Manifest::sizes`] (IO.md, "Row
+    /// padding"); otherwise exactly those sizes.
+    pub dynamic_rows: bool,
     files: BTreeMap<String, String>,
 }
 
@@ -127,6 +134,16 @@ impl Manifest {
         if raw.sizes.scene.len() != 3 || raw.sizes.model.len() != 3 || raw.pyramid.neighbour_limits.len() != 3 {
             return Err(ManifestError::Malformed { path: path.into(), reason: "expected 3 pyramid stages".into() });
         }
+        let dynamic_rows = match raw.rows.as_deref() {
+            None | Some("fixed") => false,
+            Some("dynamic") => true,
+            Some(other) => {
+                return Err(ManifestError::Malformed {
+                    path: path.into(),
+                    reason: format!("rows '{other}': expected \"dynamic\" or \"fixed\""),
+                });
+            }
+        };
         Ok(Self {
             path: path.to_path_buf(),
             sizes: raw.sizes,
@@ -137,6 +154,7 @@ impl Manifest {
             },
             graphs: raw.graphs,
             training_iterations: raw.training_iterations,
+            dynamic_rows,
             files: raw.files.into_iter().map(|(k, v)| (k, v.sha256)).collect(),
         })
     }

@@ -212,6 +212,51 @@ fn run_backbone(
     }))
 }
 
+/// Rows of a graph input fed for `real` rows whose largest size is `max`:
+/// with dynamic rows the next multiple of this, so that a few shapes recur
+/// (ONNX Runtime plans each shape once); otherwise `max`.
+pub const ROW_BUCKET: usize = 64;
+
+fn bucket(real: usize, max: usize, dynamic: bool) -> usize {
+    if dynamic { (real.div_ceil(ROW_BUCKET).max(1) * ROW_BUCKET).min(max.max(real)) } else { max }
+}
+
+/// The fine descriptors of one side (row-major, `D_FINE` wide), from its
+/// backbone features `feats_f` and the directions `dirs` of its real rows.
+/// `rows`: only those rows are embedded (fed in a bucket of them; the
+/// others stay 0), otherwise all, fed at `fed` rows.
+fn fine_descriptors(
+    graphs: &PacGraphs,
+    graph: &str,
+    feats_f: &[f32],
+    dirs: &[Vector3<f64>],
+    rows: Option<&[usize]>,
+    fed: usize,
+) -> Result<Vec<f32>, LearnedError> {
+    let Some(rows) = rows else {
+        let mut out = graphs.run(
+            graph,
+            vec![("feats_f", Input::F32(feats_f.to_vec())), ("dir_f", Input::F32(pad_directions(dirs, fed)))],
+        )?;
+        return take(&mut out, "desc_f", fed * D_FINE);
+    };
+    let n = bucket(rows.len(), usize::MAX, true);
+    let mut f = Vec::with_capacity(n * D_FINE);
+    let mut v = Vec::with_capacity(rows.len());
+    for &r in rows {
+        f.extend_from_slice(&feats_f[r * D_FINE..(r + 1) * D_FINE]);
+        v.push(dirs[r]);
+    }
+    f.resize(n * D_FINE, 0.0);
+    let mut out = graphs.run(graph, vec![("feats_f", Input::F32(f)), ("dir_f", Input::F32(pad_directions(&v, n)))])?;
+    let desc = take(&mut out, "desc_f", n * D_FINE)?;
+    let mut full = vec![0.0; dirs.len() * D_FINE];
+    for (k, &r) in rows.iter().enumerate() {
+        full[r * D_FINE..(r + 1) * D_FINE].copy_from_slice(&desc[k * D_FINE..(k + 1) * D_FINE]);
+    }
+    Ok(full)
+}
+
 fn fixed(v: &[usize]) -> [usize; 3] {
     [v.first().copied().unwrap_or(0), v.get(1).copied().unwrap_or(0), v.get(2).copied().unwrap_or(0)]
 }
@@ -456,7 +501,16 @@ pub fn pose_hypotheses(
     graphs: &PacGraphs,
     params: &LearnedParams,
 ) -> Result<Vec<Rigid3>, LearnedError> {
-    let h = hypotheses(model, scene_points, graphs, params, &mut Timings::default())?;
+    let mut t = Timings::default();
+    let h = hypotheses(model, scene_points, graphs, params, &mut t)?;
+    tracing::debug!(
+        points = h.scene0.len(),
+        pyramid_ms = 1e3 * t.pyramid_s,
+        backbone_ms = 1e3 * t.backbone_s,
+        pa_ms = 1e3 * t.pa_s,
+        fine_ms = 1e3 * t.fine_s,
+        "the network's hypotheses"
+    );
     Ok(h.scored.iter().map(|(p, _)| p * h.to_model_frame).collect())
 }
 
@@ -541,13 +595,17 @@ fn hypotheses(
     timings.pyramid_s = t0.elapsed().as_secs_f64();
 
     let t1 = Instant::now();
-    let ssz = fixed(&graphs.manifest.sizes.scene);
-    let msz = fixed(&graphs.manifest.sizes.model);
+    // Rows fed to each graph: the fixed sizes, or with dynamic rows the real
+    // rows' bucket (the model's cached features are cut to theirs).
+    let dynamic = graphs.manifest.dynamic_rows;
+    let (smax, msz) = (fixed(&graphs.manifest.sizes.scene), fixed(&graphs.manifest.sizes.model));
+    let ssz: [usize; 3] = std::array::from_fn(|s| bucket(pyramid.stages[s].points.len(), smax[s], dynamic));
     let scene =
         run_backbone(graphs, "backbone_scene", &pyramid, &normals, &centre, d, ssz)?.map_err(LearnedError::Padding)?;
     timings.backbone_s = t1.elapsed().as_secs_f64();
     let mf = &model.features;
     let (ns2, no2) = (scene.real[2], mf.real[2]);
+    let (ms, mo) = (ssz[2], bucket(no2, msz[2], dynamic));
 
     // Initial pose from the cosine of desc_c, then the alternate refinement.
     let t2 = Instant::now();
@@ -555,7 +613,7 @@ fn hypotheses(
     let sim0 = cosine(&rows(&scene.desc_c, ns2, D_COARSE), &rows(&mf.desc_c, no2, D_COARSE));
     let mut pose = coarse_pose(&sim0, &scene2, &model.points2, params.top_k);
     let mut coarse_poses: Vec<Rigid3> = pose.iter().map(|p| p * to_model_frame).collect();
-    let (mut fs, mut fo) = (scene.feats_c.clone(), mf.feats_c.clone());
+    let (mut fs, mut fo) = (scene.feats_c.clone(), mf.feats_c[..mo * D_COARSE].to_vec());
     let mut sim = sim0;
     for layer in 1..=3 {
         let Some(p) = pose else { break };
@@ -563,16 +621,16 @@ fn hypotheses(
         let inputs = vec![
             ("feats_s", Input::F32(fs)),
             ("feats_o", Input::F32(fo)),
-            ("dir_s", Input::F32(pad_directions(&vs, ssz[2]))),
-            ("dir_o", Input::F32(pad_directions(&vo, msz[2]))),
-            ("valid_s", Input::F32(valid_mask(ns2, ssz[2]))),
-            ("valid_o", Input::F32(valid_mask(no2, msz[2]))),
+            ("dir_s", Input::F32(pad_directions(&vs, ms))),
+            ("dir_o", Input::F32(pad_directions(&vo, mo))),
+            ("valid_s", Input::F32(valid_mask(ns2, ms))),
+            ("valid_o", Input::F32(valid_mask(no2, mo))),
         ];
         let mut out = graphs.run(&format!("pa_layer{layer}"), inputs)?;
-        fs = take(&mut out, "feats_s_out", ssz[2] * D_COARSE)?;
-        fo = take(&mut out, "feats_o_out", msz[2] * D_COARSE)?;
-        let full = take(&mut out, "sim", ssz[2] * msz[2])?;
-        sim = (0..ns2).flat_map(|i| full[i * msz[2]..i * msz[2] + no2].iter().copied()).collect();
+        fs = take(&mut out, "feats_s_out", ms * D_COARSE)?;
+        fo = take(&mut out, "feats_o_out", mo * D_COARSE)?;
+        let full = take(&mut out, "sim", ms * mo)?;
+        sim = (0..ns2).flat_map(|i| full[i * mo..i * mo + no2].iter().copied()).collect();
         let next = coarse_pose(&sim, &scene2, &model.points2, params.top_k);
         if next.is_some() {
             pose = next;
@@ -587,6 +645,18 @@ fn hypotheses(
     let t3 = Instant::now();
     let scene_patches = patches_of(&scene0, &scene2, params.patch_points);
     let top = top_pairs(&sim, no2, params.hypotheses);
+    // The fine graph embeds each row on its own: with dynamic rows only the
+    // rows of the matched patches are embedded.
+    let patch_rows = |patches: &[Vec<usize>], pick: &dyn Fn(&(usize, usize, f32)) -> usize| {
+        dynamic.then(|| {
+            let mut r: Vec<usize> = top.iter().flat_map(|t| patches[pick(t)].iter().copied()).collect();
+            r.sort_unstable();
+            r.dedup();
+            r
+        })
+    };
+    let rows_s = patch_rows(&scene_patches, &|t| t.0);
+    let rows_o = patch_rows(&model.patches, &|t| t.1);
     let thr = params.inlier_voxels * model.voxel0_m;
     // Most hypotheses are wrong and most of their points lie far from the
     // model: the grid answers those from an empty cell, the tree only after
@@ -598,16 +668,8 @@ fn hypotheses(
     let mut scored: Vec<(Rigid3, usize)> = vec![(coarse, count(&coarse, thr))];
     for _ in 0..params.fine_steps.max(1) {
         let (vs, vo) = directions(&scene0, &model.points0, &current);
-        let mut out_s = graphs.run(
-            "fine_scene",
-            vec![("feats_f", Input::F32(scene.feats_f.clone())), ("dir_f", Input::F32(pad_directions(&vs, ssz[0])))],
-        )?;
-        let mut out_o = graphs.run(
-            "fine_model",
-            vec![("feats_f", Input::F32(mf.feats_f.clone())), ("dir_f", Input::F32(pad_directions(&vo, msz[0])))],
-        )?;
-        let desc_s = take(&mut out_s, "desc_f", ssz[0] * D_FINE)?;
-        let desc_o = take(&mut out_o, "desc_f", msz[0] * D_FINE)?;
+        let desc_s = fine_descriptors(graphs, "fine_scene", &scene.feats_f, &vs, rows_s.as_deref(), ssz[0])?;
+        let desc_o = fine_descriptors(graphs, "fine_model", &mf.feats_f, &vo, rows_o.as_deref(), msz[0])?;
         let mut step: Vec<(Rigid3, usize)> = Vec::new();
         for &(i, j, _) in &top {
             let similarity =
