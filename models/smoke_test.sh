@@ -60,6 +60,12 @@ echo "== parity (onnxruntime fp32 vs PyTorch, int8 vs fp32)"
 "$PY" -m zerobp_pac.parity --config "$WORK/smoke.toml" --checkpoint "$WORK/run/last.pt" \
     --artifacts "$WORK/art" --golden "$WORK/golden" --pairs 2 --quant-report-only 2>&1 | { grep -v '^WARNING' || true; }
 "$PY" -m zerobp_pac.check_golden --artifacts "$WORK/art" --golden "$WORK/golden" --fp32-only 2>&1 | { grep -v '^WARNING' || true; }
+echo "== a second export of the same network keeps the first one's int8 calibration (zerobp_pac.keep_scales)"
+"$PY" -m zerobp_pac.export --config "$WORK/smoke.toml" --checkpoint "$WORK/run/last.pt" \
+    --out "$WORK/art2" 2>&1 | { grep -v -e '^WARNING' -e 'DeprecationWarning' -e 'torch.onnx.export(' -e '^exported' || true; }
+"$PY" -m zerobp_pac.keep_scales --old "$WORK/art" --new "$WORK/art2" --golden "$WORK/golden" \
+    --manifest "$WORK/art2/manifest.json" 2>&1 | { grep -v '^WARNING' || true; }
+"$PY" -c 'import json,sys; m=json.load(open(sys.argv[1])); assert m["rows"] == "dynamic", m.get("rows")' "$WORK/art2/manifest.json"
 echo "== the committed checkpoint is the shipped graphs' network (models/checkpoints/pac_small.pt)"
 "$PY" -m zerobp_pac.recover --config models/configs/pac_small.toml --artifacts models/artifacts \
     --manifest models/manifest.json --golden models/golden/io --out "$WORK/recovered.pt" 2>&1 | { grep -v -i 'warn' || true; }

@@ -1,4 +1,4 @@
-"""Export of the trained PAC network to split fixed-shape ONNX graphs
+"""Export of the trained PAC network to split ONNX graphs (any row count)
 (models/IO.md), int8 quantization (static QDQ calibrated on synth scenes,
 and dynamic), golden I/O, and models/manifest.json.
 
@@ -164,6 +164,27 @@ def io_names(name):
     return FINE_IN, FINE_OUT
 
 
+# Row axes of every graph input and output: each stage (or side) is its own
+# symbol, so the host feeds any row count up to the manifest's sizes (it
+# pads to buckets of them, IO.md "Row padding"). Index lists name the rows
+# they belong to, not the set they index.
+BACKBONE_ROWS = {"points0": "n0", "points1": "n1", "points2": "n2", "normals0": "n0", "neigh0": "n0", "neigh1": "n1",
+                 "neigh2": "n2", "pool1": "n1", "pool2": "n2", "up0": "n0", "up1": "n1",
+                 "feats_c": "n2", "desc_c": "n2", "feats_f": "n0"}
+
+
+def row_axes(name):
+    """`dynamic_axes` of graph `name` for torch.onnx.export."""
+    if name.startswith("backbone"):
+        return {k: {0: v} for k, v in BACKBONE_ROWS.items()}
+    if name.startswith("pa_layer"):
+        ax = {k: {0: "ms"} for k in ("feats_s", "dir_s", "valid_s", "feats_s_out")}
+        ax.update({k: {0: "mo"} for k in ("feats_o", "dir_o", "valid_o", "feats_o_out")})
+        ax["sim"] = {0: "ms", 1: "mo"}
+        return ax
+    return {k: {0: "n"} for k in FINE_IN + FINE_OUT}
+
+
 def graph_names(net):
     return ["backbone_scene", "backbone_model"] + [f"pa_layer{i + 1}" for i in range(len(net.layers))] + [
         "fine_scene", "fine_model"]
@@ -254,7 +275,7 @@ def main(argv=None):
         path = os.path.join(args.out, f"{name}.onnx")
         torch.onnx.export(module_for(net, name), tuple(torch.from_numpy(feed[k]) for k in ins), path,
                           input_names=ins, output_names=outs, opset_version=opset, dynamo=False,
-                          do_constant_folding=True)
+                          do_constant_folding=True, dynamic_axes=row_axes(name))
         entry = {"file": f"{name}.onnx", "inputs": {k: {"dtype": str(feed[k].dtype), "shape": list(feed[k].shape)}
                                                     for k in ins}}
         outs_np = torch_outputs(net, name, {k: feed[k] for k in ins})
@@ -292,9 +313,11 @@ def main(argv=None):
         "training_iterations": state.get("total_iter", state.get("iter")),
         "params": sum(p.numel() for p in net.parameters()),
         "sizes": {"scene": cfg["export"]["scene_sizes"], "model": cfg["export"]["model_sizes"]},
+        # every graph takes any row count up to `sizes` (IO.md "Row padding")
+        "rows": "dynamic",
         "pyramid": {"first_voxel_frac": flat["first_voxel_frac"], "radius_factor": flat["radius_factor"],
                     "neighbour_limits": [24, 28, 28]},
-        "units": "points: (p - centre) / diameter; directions: unit vectors; indices: int64, pad = fixed row count",
+        "units": "points: (p - centre) / diameter; directions: unit vectors; indices: int64, pad = the fed row count",
         "graphs": graphs,
         "validation": state.get("history", [])[-1] if state.get("history") else None,
         "validation_best": state.get("best"),
