@@ -220,6 +220,110 @@ fn fp32_matches_the_golden_outputs() {
     println!("fp32 worst relative error {worst:.3e} (bound {FP32_REL:e})");
 }
 
+/// The shipped graphs take any row count (IO.md, "Row padding"): the
+/// golden inputs cut to their real rows rounded up to the host's bucket
+/// (the pad index rewritten to the rows fed) give the golden outputs on the
+/// real rows, and the fine graph embeds a subset of rows as it embeds them
+/// among all, which is what the host feeds it.
+#[test]
+fn the_graphs_take_the_rows_the_host_feeds() {
+    let Some((graphs, dir)) = open(Precision::Fp32) else { return };
+    assert!(graphs.manifest.dynamic_rows, "the shipped manifest has rows \"dynamic\"");
+    let golden = Golden::load(&dir);
+    let bucket = |n: usize| n.div_ceil(zerobp_learned::register::ROW_BUCKET) * zerobp_learned::register::ROW_BUCKET;
+    let scene = |s: usize| golden.real("scene", s);
+    let (fixed, cut) = {
+        let f = &graphs.manifest.sizes.scene;
+        ([f[0], f[1], f[2]], [bucket(scene(0)), bucket(scene(1)), bucket(scene(2))])
+    };
+    assert!(cut.iter().zip(&fixed).all(|(c, f)| c < f), "the golden pair fills the fixed sizes: nothing is cut");
+    let mut outs = Vec::new();
+    for graph in GRAPHS {
+        let pa = graph.starts_with("pa_layer");
+        let model2 = bucket(golden.real("model", 2));
+        let inputs: Vec<(String, Input)> = golden
+            .inputs(graph)
+            .into_iter()
+            .map(|(name, input)| {
+                // (the stage whose rows it has, the stage it indexes) of a backbone input.
+                let stages = |n: &str| match n {
+                    "points0" | "normals0" => (0, None),
+                    "points1" => (1, None),
+                    "points2" => (2, None),
+                    "neigh0" => (0, Some(0)),
+                    "neigh1" => (1, Some(1)),
+                    "neigh2" => (2, Some(2)),
+                    "pool1" => (1, Some(0)),
+                    "pool2" => (2, Some(1)),
+                    "up0" => (0, Some(1)),
+                    "up1" => (1, Some(2)),
+                    other => panic!("backbone input {other}"),
+                };
+                let (rows, from, indexes) = if graph == "backbone_scene" {
+                    let (s, i) = stages(&name);
+                    (cut[s], fixed[s], i)
+                } else if pa {
+                    if name.ends_with("_s") {
+                        (cut[2], fixed[2], None)
+                    } else {
+                        (model2, graphs.manifest.sizes.model[2], None)
+                    }
+                } else {
+                    (cut[0], fixed[0], None)
+                };
+                let cut_input = match input {
+                    Input::F32(v) => {
+                        let w = v.len() / from;
+                        Input::F32(v[..rows * w].to_vec())
+                    }
+                    Input::I64(v) => {
+                        let w = v.len() / from;
+                        let (old, new) = indexes.map_or((i64::MAX, 0), |i| (fixed[i] as i64, cut[i] as i64));
+                        Input::I64(v[..rows * w].iter().map(|&x| if x == old { new } else { x }).collect())
+                    }
+                };
+                (name, cut_input)
+            })
+            .collect();
+        let named: Vec<(&str, Input)> = inputs.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        let got = graphs.run(graph, named).unwrap_or_else(|e| panic!("{graph} on cut rows: {e}"));
+        for (name, reference, _, width) in golden.outputs(graph) {
+            let (rows, cols) = golden.real_block(graph, &name);
+            // `sim` comes back `cut[2] × model2` wide, the golden `fixed × fixed`.
+            let got_block: Vec<f32> = if name == "sim" {
+                (0..rows).flat_map(|r| got[&name][r * model2..r * model2 + cols.unwrap_or(0)].iter().copied()).collect()
+            } else {
+                block(&got[&name], width, rows, cols)
+            };
+            let reference = block(&reference, width, rows, cols);
+            let (rel, max_d) = relative_error(&reference, &got_block, cols.unwrap_or(width), rows, None);
+            println!("fp32 {graph}.{name} on {rows} real rows of a bucket: max |Δ| = {max_d:.3e}, relative {rel:.3e}");
+            assert!(rel <= FP32_REL, "{graph}.{name} on cut rows: relative error {rel:e} > {FP32_REL:e}");
+            outs.push(rel);
+        }
+    }
+    // Every third real row of the fine graph's input on its own.
+    let full = run(&graphs, &golden, "fine_scene");
+    let inputs = golden.inputs("fine_scene");
+    let pick: Vec<usize> = (0..scene(0)).step_by(3).collect();
+    let gather = |name: &str, w: usize| -> Vec<f32> {
+        let Some((_, Input::F32(v))) = inputs.iter().find(|(k, _)| k == name) else { panic!("fine_scene.{name}") };
+        let mut out: Vec<f32> = pick.iter().flat_map(|&r| v[r * w..(r + 1) * w].iter().copied()).collect();
+        out.resize(bucket(pick.len()) * w, 0.0);
+        out
+    };
+    let (f, mut d) = (gather("feats_f", 64), gather("dir_f", 3));
+    for r in pick.len()..bucket(pick.len()) {
+        d[r * 3 + 2] = 1.0;
+    }
+    let sub =
+        graphs.run("fine_scene", vec![("feats_f", Input::F32(f)), ("dir_f", Input::F32(d))]).expect("fine subset");
+    let want: Vec<f32> = pick.iter().flat_map(|&r| full["desc_f"][r * 64..(r + 1) * 64].iter().copied()).collect();
+    let (rel, _) = relative_error(&want, &sub["desc_f"][..want.len()], 64, pick.len(), None);
+    assert!(rel <= FP32_REL, "fine_scene on a subset of rows: relative error {rel:e}");
+    assert!(!outs.is_empty());
+}
+
 /// The PA golden comparisons above can fail: each layer has its own
 /// weights, so running any other PA layer's graph on a layer's golden
 /// inputs must miss that layer's golden outputs by far more than the fp32
