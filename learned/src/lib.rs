@@ -1,20 +1,22 @@
-//! The learned PAC backend: the network of `models/` as fixed-shape ONNX
-//! graphs run by ONNX Runtime, and the host code around them.
+//! The learned PAC backend: the network of `models/` as ONNX graphs run by
+//! ONNX Runtime, and the host code around them.
 //!
 //! The key decision is **where the graph ends**. The exported graphs
-//! (`models/IO.md`) are dense and fixed-shape — the KPConv backbone, each
-//! position-aware cross-attention layer, the fine embedding — and
-//! everything whose shape depends on the data stays here in Rust: the voxel
-//! pyramid (`zerobp_core::registration::pyramid`, the very code Python mirrors bit for
-//! bit), padding to the fixed row counts with the pad index rewritten to the
-//! fixed size, normals, top-K pairs, weighted SVD, the alternate refinement
-//! that recomputes every layer's directions from the previous layer's pose,
-//! patches, hypothesis-and-verify and ICP. So the graphs need no top-k,
-//! SVD, loops or dynamic shapes, the same graph runs under fp32 or int8 by
-//! swapping files, and the geometry is shared with the handcrafted FPFH
-//! backend of `zerobp_core::registration::pac` — [`register()`] has the same shape as
-//! `zerobp_core::registration::pac::register` and returns its `PacResult`, so the daemon
-//! picks a backend with one enum.
+//! (`models/IO.md`) are dense, their shapes fixed but for the row axes —
+//! the KPConv backbone, each position-aware cross-attention layer, the fine
+//! embedding — and everything whose shape depends on the data stays here in
+//! Rust: the voxel pyramid (`zerobp_core::registration::pyramid`, the very
+//! code Python mirrors bit for bit), padding to a bucket of
+//! [`register::ROW_BUCKET`] rows (or, for a manifest of fixed-size graphs,
+//! to its sizes) with the pad index rewritten to the fed size, normals,
+//! top-K pairs, weighted SVD, the alternate refinement that recomputes every
+//! layer's directions from the previous layer's pose, patches,
+//! hypothesis-and-verify and ICP. So the graphs need no top-k, SVD or
+//! loops, the same graph runs under fp32 or int8 by swapping files, and the
+//! geometry is shared with the handcrafted FPFH backend of
+//! `zerobp_core::registration::pac` — [`register()`] has the same shape as
+//! `zerobp_core::registration::pac::register` and returns its `PacResult`,
+//! so the daemon picks a backend with one enum.
 //!
 //! The second decision is that ONNX Runtime is a *run-time* dependency,
 //! dlopen'ed (ort's `load-dynamic`): the binary builds and runs without it,
