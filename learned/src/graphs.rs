@@ -128,9 +128,11 @@ impl PacGraphs {
             // manifest's (IO.md, "Row padding").
             let mut shape = shape;
             if self.manifest.dynamic_rows
-                && let Some(width) = Some(shape.iter().skip(1).product::<usize>()).filter(|&w| w > 0)
+                && let Some((&max_rows, rest)) = shape.split_first()
+                && let width = rest.iter().product::<usize>()
+                && width > 0
                 && data.len() % width == 0
-                && (1..=shape[0]).contains(&(data.len() / width))
+                && (1..=max_rows).contains(&(data.len() / width))
             {
                 shape[0] = data.len() / width;
             }

@@ -223,8 +223,8 @@ fn bucket(real: usize, max: usize, dynamic: bool) -> usize {
 
 /// The fine descriptors of one side (row-major, `D_FINE` wide), from its
 /// backbone features `feats_f` and the directions `dirs` of its real rows.
-/// `rows`: only those rows are embedded (fed in a bucket of them; the
-/// others stay 0), otherwise all, fed at `fed` rows.
+/// `rows`: only those rows are embedded (fed in a bucket of them, never
+/// above `fed`; the others stay 0), otherwise all, fed at `fed` rows.
 fn fine_descriptors(
     graphs: &PacGraphs,
     graph: &str,
@@ -240,7 +240,7 @@ fn fine_descriptors(
         )?;
         return take(&mut out, "desc_f", fed * D_FINE);
     };
-    let n = bucket(rows.len(), usize::MAX, true);
+    let n = bucket(rows.len(), fed, true);
     let mut f = Vec::with_capacity(n * D_FINE);
     let mut v = Vec::with_capacity(rows.len());
     for &r in rows {
@@ -255,6 +255,14 @@ fn fine_descriptors(
         full[r * D_FINE..(r + 1) * D_FINE].copy_from_slice(&desc[k * D_FINE..(k + 1) * D_FINE]);
     }
     Ok(full)
+}
+
+/// The rows of the `picked` patches, ascending, each once.
+fn rows_of(patches: &[Vec<usize>], picked: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut rows: Vec<usize> = picked.flat_map(|k| patches[k].iter().copied()).collect();
+    rows.sort_unstable();
+    rows.dedup();
+    rows
 }
 
 fn fixed(v: &[usize]) -> [usize; 3] {
@@ -647,16 +655,8 @@ fn hypotheses(
     let top = top_pairs(&sim, no2, params.hypotheses);
     // The fine graph embeds each row on its own: with dynamic rows only the
     // rows of the matched patches are embedded.
-    let patch_rows = |patches: &[Vec<usize>], pick: &dyn Fn(&(usize, usize, f32)) -> usize| {
-        dynamic.then(|| {
-            let mut r: Vec<usize> = top.iter().flat_map(|t| patches[pick(t)].iter().copied()).collect();
-            r.sort_unstable();
-            r.dedup();
-            r
-        })
-    };
-    let rows_s = patch_rows(&scene_patches, &|t| t.0);
-    let rows_o = patch_rows(&model.patches, &|t| t.1);
+    let rows_s = dynamic.then(|| rows_of(&scene_patches, top.iter().map(|t| t.0)));
+    let rows_o = dynamic.then(|| rows_of(&model.patches, top.iter().map(|t| t.1)));
     let thr = params.inlier_voxels * model.voxel0_m;
     // Most hypotheses are wrong and most of their points lie far from the
     // model: the grid answers those from an empty cell, the tree only after
