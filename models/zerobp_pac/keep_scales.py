@@ -22,7 +22,6 @@ are refreshed.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 
@@ -31,14 +30,16 @@ import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
+from .check_golden import load
+from .export import sha256
+
 GRAPHS = ["pa_layer1", "pa_layer2", "pa_layer3", "fine_scene", "fine_model"]
 
 
 def golden_inputs(golden: str, index: dict, name: str):
     if name not in index["graphs"]:
         return None
-    return {k: np.fromfile(os.path.join(golden, m["file"]), dtype=np.dtype(m["stored"])).reshape(m["shape"])
-            .astype(m["dtype"]) for k, m in index["graphs"][name]["inputs"].items()}
+    return {k: load(golden, m) for k, m in index["graphs"][name]["inputs"].items()}
 
 
 def recalibrated(a, name, old):
@@ -100,8 +101,7 @@ def main(argv=None):
     mdir = os.path.dirname(os.path.abspath(args.manifest))
     for rel, entry in manifest["files"].items():
         p = os.path.join(mdir, rel)
-        with open(p, "rb") as f:
-            entry["sha256"] = hashlib.sha256(f.read()).hexdigest()
+        entry["sha256"] = sha256(p)
         entry["bytes"] = os.path.getsize(p)
     with open(args.manifest, "w") as f:
         json.dump(manifest, f, indent=1)
