@@ -40,7 +40,7 @@ out, parts = sys.argv[1], sys.argv[2:]
 rows, tot = [], dict(t=0, g=0, w=0, s=0, l=0, t2=0, g2=0)
 print("| part | triggers | good picks | wrong picks | NoPick by reason | NoPicks the true poses could pick | parts start → left | cleared | good picks / triggers until 2 left | registrations / trigger | reused / trigger | vision p50 / p99 ms | capture p50 ms |")
 print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-vis = []
+vis, lost = [], {}
 for p in parts:
     name = os.path.basename(p)[:-4]
     s = json.load(open(os.path.join(out, name + ".json")))
@@ -60,7 +60,17 @@ for p in parts:
     tot["t"] += s["triggers"]; tot["g"] += s["good_picks"]; tot["w"] += s["wrong_picks"]
     tot["s"] += s["parts_start"]; tot["l"] += s["parts_left"]
     vis.append(s["vision_ms_p50"])
+    for k, v in s.get("nopicks_truth_lost", {}).items():
+        lost.setdefault(k, {})[name] = v
 vis.sort()
 print(f"| **all** | {tot['t']} | {tot['g']} | {tot['w']} | | {tot.get('p', 0)} of {tot.get('n', 0)} | {tot['s']} → {tot['l']} | {100*(1-tot['l']/max(tot['s'],1)):.0f} % | "
       f"{100*tot['g']/max(tot['t'],1):.0f} % of all triggers | {tot.get('r', 0)/max(tot['t'],1):.1f} | {tot.get('u', 0)/max(tot['t'],1):.1f} | median of p50s {vis[len(vis)//2]:.0f} | |")
+if lost:
+    # Where the part the true poses would have picked was lost, for those
+    # NoPicks (zerobp demo --closed-loop diagnoses each on the trigger line).
+    print()
+    print("| where the pickable part was lost | NoPicks | parts |")
+    print("|---|---:|---|")
+    for k, by in sorted(lost.items(), key=lambda kv: -sum(kv[1].values())):
+        print(f"| {k} | {sum(by.values())} | " + ", ".join(f"{n} {v}" for n, v in sorted(by.items())) + " |")
 PY

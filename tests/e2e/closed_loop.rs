@@ -41,6 +41,11 @@ fn the_closed_loop_cell_counts_every_trigger_and_removes_only_good_picks() {
     // Only good picks take parts out of the bins.
     assert_eq!(n("parts_start") - n("parts_left"), n("good_picks"), "{s}");
     assert_eq!(s["bins"].as_array().map(Vec::len), Some(2), "{s}");
+    // Every NoPick the true poses could have answered says where its part
+    // was lost.
+    let lost: u64 =
+        s["nopicks_truth_lost"].as_object().expect("lost parts by stage").values().filter_map(|v| v.as_u64()).sum();
+    assert_eq!(lost, n("nopicks_truth_pickable"), "{s}");
     for k in ["vision_ms_p50", "vision_ms_p99", "capture_ms_p50"] {
         assert!(s[k].as_f64().is_some_and(|v| v > 0.0), "{k}: {s}");
     }

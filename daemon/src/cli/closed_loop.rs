@@ -61,6 +61,8 @@ pub struct Tally {
     /// …and, for the others, the test that rejected most of the true
     /// poses' grasps (the pile held nothing this gripper could pick).
     pub nopicks_truth_hurdles: BTreeMap<String, u32>,
+    /// Where the pickable part of those NoPicks was lost ([`Lost`]).
+    pub nopicks_truth_lost: BTreeMap<String, u32>,
 }
 
 impl Tally {
@@ -76,6 +78,7 @@ impl Tally {
             (&mut self.nograsp_hurdles, &other.nograsp_hurdles),
             (&mut self.wrong, &other.wrong),
             (&mut self.nopicks_truth_hurdles, &other.nopicks_truth_hurdles),
+            (&mut self.nopicks_truth_lost, &other.nopicks_truth_lost),
         ] {
             for (k, v) in theirs {
                 *mine.entry(k.clone()).or_default() += v;
@@ -222,8 +225,24 @@ pub fn run_cell(
                                     let t = &truths[c.candidate];
                                     let near = nearest(t, result.candidates.iter().map(|e| &e.camera_from_model))
                                         .map(|(k, r, d)| (r, d, result.candidates[k].score));
+                                    let missed = why_missed(
+                                        &Missed {
+                                            depth: &capture.depth,
+                                            det,
+                                            mask_visib: &scene.instances[c.candidate].mask_visib,
+                                            truth: t,
+                                            kept: &result.candidates,
+                                            min_score: settings.min_score,
+                                            prior: &prior,
+                                            boundaries: crate::cli::backend::as_source(&a.boundaries),
+                                        },
+                                        part,
+                                        params,
+                                    );
+                                    count(&mut run.nopicks_truth_lost, missed.lost.to_string());
+                                    let why = missed.text;
                                     format!(
-                                        "the true poses could pick (instance {}, grasp {} tilted {:.0}°; nearest pose {})",
+                                        "the true poses could pick (instance {}, grasp {} tilted {:.0}°; nearest pose {}; {why})",
                                         c.candidate,
                                         c.grasp_name,
                                         c.tilt_rad.to_degrees(),
@@ -424,6 +443,124 @@ fn wrong_pose_evidence(
     )
 }
 
+/// Where the part the true poses would have picked was lost, for a NoPick
+/// they could have answered: the first of these that holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Lost {
+    /// A kept pose lies within the judge's 0.1·d of it: the pose was found
+    /// and not sent (a twin fits nearly as well, a missed pick's repeat,
+    /// or no grasp under it passed).
+    PoseNotSent,
+    /// Less than half its visible surface lies in the bin's region of
+    /// interest (on the floor's clearance, against a wall).
+    OutsideRoi,
+    /// Its true pose verifies below `pick.min_score`: no pose of it could
+    /// be sent.
+    TrueScoreLow,
+    /// No segment holds half of its visible surface.
+    SegmentPartial,
+    /// Registered on its own true pixels, it lands farther than 0.1·d or
+    /// verifies below `pick.min_score`.
+    RegistrationWrong,
+    /// Segmented and registrable, yet the cycle kept no pose of it.
+    InTheCycle,
+}
+
+impl std::fmt::Display for Lost {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Lost::PoseNotSent => "pose kept, not sent",
+            Lost::OutsideRoi => "outside the ROI",
+            Lost::TrueScoreLow => "true pose verifies below min_score",
+            Lost::SegmentPartial => "segment holds < 50 %",
+            Lost::RegistrationWrong => "wrong on its own pixels",
+            Lost::InTheCycle => "lost in the cycle",
+        })
+    }
+}
+
+/// What [`why_missed`] looks at: the frame, the detection and the true
+/// visible mask and pose of the part the true poses picked, and what the
+/// cycle kept.
+struct Missed<'a> {
+    depth: &'a zerobp_core::frame::depth::DepthFrame,
+    det: &'a zerobp_core::frame::bin::BinDetection,
+    mask_visib: &'a [u8],
+    truth: &'a Rigid3,
+    kept: &'a [zerobp_pipeline::Candidate],
+    min_score: f64,
+    prior: &'a BinPrior,
+    boundaries: Option<&'a dyn zerobp_pipeline::frame::BoundarySource>,
+}
+
+/// The diagnosis of one missed pick.
+struct MissedWhy {
+    lost: Lost,
+    text: String,
+}
+
+/// Where a pickable part was lost: how much of its visible surface lies in
+/// the bin's region of interest, how much of it the best segment holds (and
+/// how pure that segment is), how well its true pose verifies, and what
+/// registering its true visible pixels (the ROI's share of them) gives —
+/// segmentation, verification and registration told apart. Run outside
+/// the trigger's vision time.
+fn why_missed(m: &Missed<'_>, part: &zerobp_pipeline::PickablePart, params: &PipelineParams) -> MissedWhy {
+    let model = &part.part;
+    let (depth, mask) = (m.depth, m.mask_visib);
+    let visible: Vec<u32> =
+        (0..mask.len()).filter(|&i| mask[i] > 0 && depth.depth_at(i) > 0.0).map(|i| i as u32).collect();
+    let in_roi: Vec<u32> = visible.iter().copied().filter(|&i| m.det.roi.get(i as usize) == Some(&true)).collect();
+    let share = |n: usize, of: usize| n as f64 / of.max(1) as f64;
+    let close = |pose: &Rigid3| zerobp_pipeline::passes::pose_distance(model, pose, m.truth) < 0.1 * model.diameter_m;
+    let segments = zerobp_pipeline::frame::segment_frame(depth, m.prior, Some(model.diameter_m), params, m.boundaries);
+    let held = match &segments {
+        Ok((_, segs)) => {
+            segs.iter().map(|s| (s.pixels.iter().filter(|&&i| mask[i as usize] > 0).count(), s.pixels.len())).max()
+        }
+        Err(_) => None,
+    };
+    let segment = match (&segments, held) {
+        (Err(e), _) => format!("no segments ({e})"),
+        (Ok(_), None) => "no segments".to_string(),
+        (Ok(_), Some((h, n))) => format!(
+            "the best segment holds {:.0} % of it ({:.0} % pure)",
+            100.0 * share(h, in_roi.len()),
+            100.0 * share(h, n)
+        ),
+    };
+    let tol = params.verify.tol_m(model.diameter_m);
+    let true_score = zerobp_core::frame::verify::verify_pose(depth, &model.points, &model.normals, m.truth, tol).score;
+    let own = zerobp_pipeline::passes::register_pixels(depth, &in_roi, model, params);
+    let registered = match &own {
+        Some((pose, score)) => format!(
+            "registered on them {:.0}° {:.1} mm off, score {score:.2}",
+            rotation_error(pose, m.truth).to_degrees(),
+            translation_error(pose, m.truth) * 1e3
+        ),
+        None => "registration on them failed".to_string(),
+    };
+    let lost = if m.kept.iter().any(|c| close(&c.camera_from_model)) {
+        Lost::PoseNotSent
+    } else if share(in_roi.len(), visible.len()) < 0.5 {
+        Lost::OutsideRoi
+    } else if true_score < m.min_score {
+        Lost::TrueScoreLow
+    } else if held.is_none_or(|(h, _)| share(h, in_roi.len()) < 0.5) {
+        Lost::SegmentPartial
+    } else if !own.is_some_and(|(pose, score)| close(&pose) && score >= m.min_score) {
+        Lost::RegistrationWrong
+    } else {
+        Lost::InTheCycle
+    };
+    let text = format!(
+        "lost: {lost}; {} px visible, {:.0} % in the ROI; {segment}; the true pose verifies {true_score:.2}; {registered}",
+        visible.len(),
+        100.0 * share(in_roi.len(), visible.len())
+    );
+    MissedWhy { lost, text }
+}
+
 /// The pick the true poses give on this frame: every instance offered at
 /// score 1 to the same grasp choice, against the same obstacles and
 /// measured depth as the pipeline's own candidates — what a perfect
@@ -448,7 +585,7 @@ fn truth_pick(
 /// Prints the summary and writes it as JSON when asked.
 pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
     println!(
-        "{} ({}): {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}; the true poses could pick in {} of them, the others {:?}); parts {} → {} ({:.0} % cleared on average); \
+        "{} ({}): {} triggers, {} good picks, {} wrong picks, NoPick {:?} (NoGrasp by hurdle {:?}; the true poses could pick in {} of them, lost {:?}; the others {:?}); parts {} → {} ({:.0} % cleared on average); \
          good picks until 2 parts left {:.0} % of triggers; vision p50 {:.0} ms, p99 {:.0} ms; capture p50 {:.0} ms",
         s.part,
         s.backend,
@@ -458,6 +595,7 @@ pub fn report(s: &Summary, json: Option<&Path>) -> Result<()> {
         s.total.nopicks,
         s.total.nograsp_hurdles,
         s.total.nopicks_truth_pickable,
+        s.total.nopicks_truth_lost,
         s.total.nopicks_truth_hurdles,
         s.total.parts_start,
         s.total.parts_left,
