@@ -233,6 +233,7 @@ pub fn run_cell(
                                             truth: t,
                                             kept: &result.candidates,
                                             min_score: settings.min_score,
+                                            threshold: judge.threshold,
                                             prior: &prior,
                                             boundaries: crate::cli::backend::as_source(&a.boundaries),
                                         },
@@ -489,6 +490,8 @@ struct Missed<'a> {
     truth: &'a Rigid3,
     kept: &'a [zerobp_pipeline::Candidate],
     min_score: f64,
+    /// The judge's ADD(-S) threshold, a fraction of the diameter.
+    threshold: f64,
     prior: &'a BinPrior,
     boundaries: Option<&'a dyn zerobp_pipeline::frame::BoundarySource>,
 }
@@ -512,7 +515,8 @@ fn why_missed(m: &Missed<'_>, part: &zerobp_pipeline::PickablePart, params: &Pip
         (0..mask.len()).filter(|&i| mask[i] > 0 && depth.depth_at(i) > 0.0).map(|i| i as u32).collect();
     let in_roi: Vec<u32> = visible.iter().copied().filter(|&i| m.det.roi.get(i as usize) == Some(&true)).collect();
     let share = |n: usize, of: usize| n as f64 / of.max(1) as f64;
-    let close = |pose: &Rigid3| zerobp_pipeline::passes::pose_distance(model, pose, m.truth) < 0.1 * model.diameter_m;
+    let close =
+        |pose: &Rigid3| zerobp_pipeline::passes::pose_distance(model, pose, m.truth) < m.threshold * model.diameter_m;
     let segments = zerobp_pipeline::frame::segment_frame(depth, m.prior, Some(model.diameter_m), params, m.boundaries);
     let held = match &segments {
         Ok((_, segs)) => {
